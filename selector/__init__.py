@@ -17,7 +17,7 @@ Example::
     >>> policy = make_policy("selector", estimator=LinearRegressionBound(epsilon=0.1))
     >>> d = policy.decide([0.9, 0.8, 0.7, 0.9], c_slow=2.5, weights=RewardWeights(alpha=1, beta=0.003))
     >>> d.model, d.reason
-    ('slow', 'estimated loss gap 0.02273 > threshold 0.0075 = lambda 0.003 x c_slow 2.5')
+    ('slow', 'estimated loss gap 0.02273 (from sq_norm = 2.75) > threshold 0.0075 = lambda 0.003 x c_slow 2.5')
 """
 
 from __future__ import annotations

@@ -44,6 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from selector.decision import Decision, threshold
 from selector.errors import ConfigError
+from selector.features import Scores
 from selector.policies import SelectorPolicy
 from selector.reward import RewardWeights
 
@@ -155,8 +156,9 @@ class BudgetedPolicy:
 
     def decide(self, y_fast: ArrayLike, c_slow: float, weights: RewardWeights, *,
                y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
-               now: float | None = None) -> Decision:
-        gap = float(self.base.loss_gaps(np.asarray(y_fast, dtype=float)[None, ...])[0])
+               scores: Scores | None = None, now: float | None = None) -> Decision:
+        one = None if scores is None else {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in scores.items()}
+        gap = float(self.base.loss_gaps(np.asarray(y_fast, dtype=float)[None, ...], one)[0])
         c_slow = float(c_slow)
         base_thr = threshold(c_slow, weights)
         use, eff_thr, outcome = self._step(gap, c_slow, weights.lam, weights.alpha, now)
@@ -174,9 +176,9 @@ class BudgetedPolicy:
 
     def actions(self, y_fast: ArrayLike, c_slow: ArrayLike, weights: RewardWeights, *,
                 y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
-                times: ArrayLike | None = None) -> NDArray[np.int8]:
+                scores: Scores | None = None, times: ArrayLike | None = None) -> NDArray[np.int8]:
         """Sequential decisions over a stream; ``times`` (seconds per input) for a spend budget."""
-        gaps = self.base.loss_gaps(y_fast)
+        gaps = self.base.loss_gaps(y_fast, scores)
         n = gaps.size
         cs = np.broadcast_to(np.asarray(c_slow, dtype=float), (n,))
         if np.isnan(cs).any() or (cs < 0).any():

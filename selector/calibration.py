@@ -39,7 +39,7 @@ from selector.estimators import (
     LinearRegressionBound,
     fit_gap_table,
 )
-from selector.features import compute_feature
+from selector.features import Scores, compute_feature, score_name
 from selector.reward import squared_l2
 
 __all__ = [
@@ -54,7 +54,10 @@ __all__ = [
 ]
 
 CALIBRATION_FORMAT = "edgecloud.selector.calibration"
-SCHEMA_VERSION = 1
+#: 2 added the table's ``score_quantiles`` and ``source`` (tables keyed on a score of the fast tier); files of
+#: version 1 still load, without them.
+SCHEMA_VERSION = 2
+READABLE_SCHEMA_VERSIONS = (1, 2)
 
 Relation = Literal["two_sided", "one_sided"]
 
@@ -220,8 +223,9 @@ class Calibration:
         if not isinstance(data, dict) or data.get("format") != CALIBRATION_FORMAT:
             raise SchemaError(f"not a selector calibration (format should be {CALIBRATION_FORMAT!r})")
         version = data.get("schema_version")
-        if version != SCHEMA_VERSION:
-            raise SchemaError(f"calibration schema_version {version!r} is not supported (expected {SCHEMA_VERSION})")
+        if version not in READABLE_SCHEMA_VERSIONS:
+            raise SchemaError(f"calibration schema_version {version!r} is not supported (this version reads "
+                              f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))})")
         try:
             table = data.get("table")
             eps = data["epsilon"]
@@ -281,6 +285,8 @@ def calibrate(
     min_count: int = 20,
     table_target: Literal["lemma1", "theorem1"] = "lemma1",
     metadata: dict[str, Any] | None = None,
+    scores: Scores | None = None,
+    source: str | None = None,
 ) -> Calibration:
     """Fit epsilon, M and the empirical gap table on paired calibration samples.
 
@@ -294,6 +300,8 @@ def calibrate(
             output of the calibration samples.
         table_target: ``"lemma1"`` fits ``E[L(y_fast, y_slow)]``; ``"theorem1"`` fits
             ``E[L(y_fast, y_true) - L(y_slow, y_true)]``.
+        scores, source: for ``feature="score:<name>"``, the fast tier's scores on the same inputs (one array
+            of length ``n`` per name) and the identity of the model that emitted them.
 
     Raises:
         CalibrationError: on empty, non-finite or mismatched data.
@@ -317,6 +325,8 @@ def calibrate(
         gaps, increasing = lemma_gap, True
     else:
         raise ConfigError(f"table_target must be 'lemma1' or 'theorem1', got {table_target!r}")
+    if score_name(feature) is not None and center is not None:
+        raise ConfigError("a table keyed on a score takes no center")
     if isinstance(center, str):
         if center != "mean":
             raise ConfigError(f"center must be 'mean', a vector or None, got {center!r}")
@@ -325,10 +335,12 @@ def calibrate(
         ctr = None if center is None else np.asarray(center, dtype=float).reshape(-1)
         if ctr is not None and ctr.shape != (yf.shape[1],):
             raise ConfigError(f"center has {ctr.size} entries for outputs of dimension {yf.shape[1]}")
+    values = compute_feature(feature, yf if ctr is None else yf - ctr, scores)
+    if values.shape != (yf.shape[0],):
+        raise CalibrationError(f"feature {feature!r} has shape {values.shape} for {yf.shape[0]} samples")
     table = fit_gap_table(
-        compute_feature(feature, yf if ctr is None else yf - ctr), gaps, feature=feature, method=method,
-        increasing=increasing, n_bins=n_bins, min_count=min(min_count, yf.shape[0]), target=table_target,
-        center=ctr,
+        values, gaps, feature=feature, method=method, increasing=increasing, n_bins=n_bins,
+        min_count=min(min_count, yf.shape[0]), target=table_target, center=ctr, source=source,
     )
     return Calibration(
         epsilon=eps,

@@ -58,6 +58,12 @@ class Decision:
         policy: the policy's registry name.
         estimator: the loss-gap estimator's name, ``None`` when there is none.
         reason: one human-readable sentence.
+        score: what the estimate was read from (``"score:gap_head"``, ``"sq_norm"``, ...), ``None`` when
+            there is no estimate.
+        score_value: that quantity's value for this input.
+        target_share: set when the policy offloads a target share of frames instead of comparing the gap
+            with ``lambda * c_slow``; the cut on the score is then ``score_threshold``.
+        score_threshold: the cut on ``score`` that a target share set (calibration quantile).
 
     ``to_dict()`` writes non-finite floats as ``null`` (JSON has no infinity) and ``from_dict`` reads a
     ``null`` threshold or c_slow back as ``inf``.
@@ -77,6 +83,10 @@ class Decision:
     policy: str = "selector"
     estimator: str | None = None
     reason: str = ""
+    score: str | None = None
+    score_value: float | None = None
+    target_share: float | None = None
+    score_threshold: float | None = None
 
     @property
     def use_slow(self) -> bool:
@@ -97,6 +107,10 @@ class Decision:
             "policy": self.policy,
             "estimator": self.estimator,
             "reason": self.reason,
+            "score": self.score,
+            "score_value": _json_float(self.score_value),
+            "target_share": self.target_share,
+            "score_threshold": _json_float(self.score_threshold),
         }
 
     def to_json(self) -> str:
@@ -124,6 +138,8 @@ def decide(
     *,
     estimator: str | None = None,
     policy: str = "selector",
+    score: str | None = None,
+    score_value: float | None = None,
 ) -> Decision:
     """Lemma 1 (or Theorem 1, given Theorem 1's gap): slow iff ``lambda * c_slow < loss_gap``.
 
@@ -131,6 +147,7 @@ def decide(
         loss_gap: the estimated expected loss gap for this input.
         c_slow: the slow tier's current cost; ``inf`` means unreachable, and never offloads.
         weights: alpha and beta of Eq. 1.
+        score, score_value: what the estimate was read from, recorded in the decision.
     """
     gap = float(loss_gap)
     if math.isnan(gap):
@@ -138,11 +155,14 @@ def decide(
     thr = threshold(c_slow, weights)
     if math.isinf(thr):
         return Decision("fast", gap, thr, float(c_slow), weights.lam, policy, estimator,
-                        "slow tier unreachable (c_slow = inf): fast answer kept")
+                        "slow tier unreachable (c_slow = inf): fast answer kept", score, score_value)
+    read = "" if score is None or score_value is None else f" (from {score} = {score_value:.4g})"
     if thr < gap:
         model: Model = "slow"
-        reason = f"estimated loss gap {gap:.4g} > threshold {thr:.4g} = lambda {weights.lam:.4g} x c_slow {c_slow:.4g}"
+        reason = (f"estimated loss gap {gap:.4g}{read} > threshold {thr:.4g} = lambda {weights.lam:.4g} x "
+                  f"c_slow {c_slow:.4g}")
     else:
         model = "fast"
-        reason = f"estimated loss gap {gap:.4g} <= threshold {thr:.4g} = lambda {weights.lam:.4g} x c_slow {c_slow:.4g}"
-    return Decision(model, gap, thr, float(c_slow), weights.lam, policy, estimator, reason)
+        reason = (f"estimated loss gap {gap:.4g}{read} <= threshold {thr:.4g} = lambda {weights.lam:.4g} x "
+                  f"c_slow {c_slow:.4g}")
+    return Decision(model, gap, thr, float(c_slow), weights.lam, policy, estimator, reason, score, score_value)

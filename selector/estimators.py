@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from selector.errors import CalibrationError, ConfigError
-from selector.features import compute_feature
+from selector.features import Scores, compute_feature, score_name
 
 __all__ = [
     "DNNBound",
@@ -50,8 +50,13 @@ class LossGapEstimator(Protocol):
     @property
     def name(self) -> str: ...
 
-    def estimate(self, y_fast: ArrayLike) -> Any:
-        """Estimated loss gap for one output (shape ``(m,)``) or a batch (shape ``(N, m)``)."""
+    def estimate(self, y_fast: ArrayLike, scores: Scores | None = None) -> Any:
+        """Estimated loss gap for one output (shape ``(m,)``) or a batch (shape ``(N, m)``); ``scores`` are
+        the scalars the fast tier emits beside its answer (ignored by estimators that do not use them)."""
+        ...
+
+    def score(self, y_fast: ArrayLike, scores: Scores | None = None) -> tuple[str, Any]:
+        """The quantity the estimate is a function of: its name and its value(s), for the decision record."""
         ...
 
     def to_dict(self) -> dict[str, Any]: ...
@@ -78,9 +83,12 @@ class LinearRegressionBound:
         if not (math.isfinite(self.epsilon) and self.epsilon >= 0):
             raise ConfigError(f"epsilon must be finite and >= 0, got {self.epsilon!r}")
 
-    def estimate(self, y_fast: ArrayLike) -> Any:
+    def estimate(self, y_fast: ArrayLike, scores: Scores | None = None) -> Any:
         e = self.epsilon
         return _scalar_or_array(e * e * _sq_norm(y_fast) / (1.0 + e) ** 2)
+
+    def score(self, y_fast: ArrayLike, scores: Scores | None = None) -> tuple[str, Any]:
+        return "sq_norm", _scalar_or_array(_sq_norm(y_fast))
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "epsilon": self.epsilon}
@@ -117,9 +125,12 @@ class DNNBound:
         if not (math.isfinite(self.M) and self.M >= 0):
             raise ConfigError(f"M must be finite and >= 0, got {self.M!r}")
 
-    def estimate(self, y_fast: ArrayLike) -> Any:
+    def estimate(self, y_fast: ArrayLike, scores: Scores | None = None) -> Any:
         e, d = self.epsilon, self.delta
         return _scalar_or_array(d * self.M + (1.0 - d) * e * e * _sq_norm(y_fast) / (1.0 - e) ** 2)
+
+    def score(self, y_fast: ArrayLike, scores: Scores | None = None) -> tuple[str, Any]:
+        return "sq_norm", _scalar_or_array(_sq_norm(y_fast))
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "epsilon": self.epsilon, "delta": self.delta, "M": self.M}
@@ -139,6 +150,12 @@ class GapTable:
     ``L(y_fast, y_true) - L(y_slow, y_true)``. With a ``center`` ``c`` the feature is computed on
     ``y_fast - c`` (for instance ``sq_norm`` becomes ``||y_fast - c||^2``, the distance of the fast
     output from its typical value on the calibration split).
+
+    A table keyed on a score the fast tier emits (``feature="score:<name>"``) reads it from ``scores`` and
+    records ``source``, the identity of the model that emitted the calibration scores, so that a service can
+    refuse a table fitted on another model (:meth:`check_source`). ``score_quantiles`` are quantiles of the
+    feature on the calibration samples, at evenly spaced levels from 0 to 1: they turn a target slow-call
+    share into a cut on the feature (:meth:`feature_at_share`).
     """
 
     feature: str
@@ -149,6 +166,8 @@ class GapTable:
     target: GapTarget = "lemma1"
     increasing: bool | None = True
     center: tuple[float, ...] | None = None
+    score_quantiles: tuple[float, ...] | None = None
+    source: str | None = None
 
     def __post_init__(self) -> None:
         if self.method not in ("isotonic", "binned"):
@@ -163,23 +182,47 @@ class GapTable:
             raise CalibrationError("gap table cuts must be strictly increasing")
         if not all(math.isfinite(v) for v in (*self.cuts, *self.values)):
             raise CalibrationError("gap table cuts and values must be finite")
+        q = self.score_quantiles
+        if q is not None and (len(q) < 2 or not all(math.isfinite(v) for v in q)
+                              or any(b < a for a, b in zip(q, q[1:], strict=False))):
+            raise CalibrationError("gap table score_quantiles must be >= 2 finite, non-decreasing values")
+        if self.center is not None and score_name(self.feature) is not None:
+            raise CalibrationError("a table keyed on a score has no center")
 
     def lookup(self, feature_values: ArrayLike) -> Any:
         idx = np.searchsorted(np.asarray(self.cuts), np.asarray(feature_values, dtype=float), side="right")
         return _scalar_or_array(np.asarray(self.values)[idx])
 
-    def features(self, y_fast: ArrayLike) -> Any:
-        """The table's feature of one fast output or a batch."""
+    def features(self, y_fast: ArrayLike, scores: Scores | None = None) -> Any:
+        """The table's feature of one fast output or a batch (a score's value, for a score-keyed table)."""
         y = np.asarray(y_fast, dtype=float)
         if self.center is not None:
             if y.shape[-1:] != (len(self.center),):
                 raise ConfigError(f"fast output of shape {y.shape} does not match the table's center "
                                   f"of length {len(self.center)}")
             y = y - np.asarray(self.center)
-        return compute_feature(self.feature, y)
+        return _scalar_or_array(compute_feature(self.feature, y, scores))
 
-    def estimate(self, y_fast: ArrayLike) -> Any:
-        return self.lookup(self.features(y_fast))
+    def estimate(self, y_fast: ArrayLike, scores: Scores | None = None) -> Any:
+        return self.lookup(self.features(y_fast, scores))
+
+    def feature_at_share(self, share: float) -> float:
+        """The cut ``tau`` on the feature above which a ``share`` of the calibration samples lie."""
+        if self.score_quantiles is None:
+            raise CalibrationError("this table has no score quantiles (refit it to use a target slow-call share)")
+        if not 0 <= share <= 1:
+            raise ConfigError(f"share must lie in [0, 1], got {share!r}")
+        q = np.asarray(self.score_quantiles)
+        levels = np.linspace(0.0, 1.0, q.size)
+        return float(np.interp(1.0 - share, levels, q))
+
+    def check_source(self, source: str | None) -> None:
+        """Refuse to serve a score-keyed table with a model other than the one it was fitted on."""
+        if score_name(self.feature) is None or self.source is None:
+            return
+        if source != self.source:
+            raise CalibrationError(f"this table was fitted on the scores of {self.source}, not of {source}: "
+                                   "recalibrate the selector for this fast model")
 
     @property
     def feature_label(self) -> str:
@@ -212,6 +255,8 @@ class GapTable:
             "target": self.target,
             "increasing": self.increasing,
             "center": None if self.center is None else list(self.center),
+            "score_quantiles": None if self.score_quantiles is None else list(self.score_quantiles),
+            "source": self.source,
         }
 
     @classmethod
@@ -226,6 +271,9 @@ class GapTable:
                 target=data.get("target", "lemma1"),
                 increasing=data.get("increasing"),
                 center=None if data.get("center") is None else tuple(float(c) for c in data["center"]),
+                score_quantiles=(None if data.get("score_quantiles") is None
+                                 else tuple(float(q) for q in data["score_quantiles"])),
+                source=None if data.get("source") is None else str(data["source"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"malformed gap table: {exc}") from exc
@@ -245,8 +293,11 @@ class EmpiricalGap:
     table: GapTable
     name: ClassVar[str] = "empirical"
 
-    def estimate(self, y_fast: ArrayLike) -> Any:
-        return self.table.estimate(y_fast)
+    def estimate(self, y_fast: ArrayLike, scores: Scores | None = None) -> Any:
+        return self.table.estimate(y_fast, scores)
+
+    def score(self, y_fast: ArrayLike, scores: Scores | None = None) -> tuple[str, Any]:
+        return self.table.feature_label, self.table.features(y_fast, scores)
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "table": self.table.to_dict()}
@@ -293,6 +344,8 @@ def fit_gap_table(
     min_count: int = 20,
     target: GapTarget = "lemma1",
     center: ArrayLike | None = None,
+    source: str | None = None,
+    n_quantiles: int = 201,
 ) -> GapTable:
     """Fit ``E[gap | feature]`` on calibration samples.
 
@@ -306,6 +359,8 @@ def fit_gap_table(
         increasing: the isotonic direction; ``None`` picks the sign of the feature-gap correlation.
         center: recorded in the table (the caller computed ``feature_values`` on ``y_fast - center``).
         min_count: the fewest samples a row may hold.
+        source: the identity of the model whose scores these are (see :meth:`GapTable.check_source`).
+        n_quantiles: how many evenly spaced quantiles of the feature to keep (for a target slow-call share).
 
     Raises:
         CalibrationError: on empty, non-finite or mismatched inputs, or fewer samples than ``min_count``.
@@ -324,6 +379,7 @@ def fit_gap_table(
         raise CalibrationError(f"{x.size} samples is fewer than min_count={min_count}")
 
     ctr = None if center is None else tuple(float(c) for c in np.asarray(center, dtype=float).reshape(-1))
+    quantiles = tuple(float(q) for q in np.quantile(x, np.linspace(0.0, 1.0, max(n_quantiles, 2))))
 
     order = np.argsort(x, kind="stable")
     x, g = x[order], g[order]
@@ -352,7 +408,7 @@ def fit_gap_table(
             else:
                 i += 1
         return GapTable(feature, tuple(float(c) for c in edges), tuple(vals),
-                        tuple(int(w) for w in wts), "binned", target, None, ctr)
+                        tuple(int(w) for w in wts), "binned", target, None, ctr, quantiles, source)
 
     if method != "isotonic":
         raise ConfigError(f"method must be 'isotonic' or 'binned', got {method!r}")
@@ -380,4 +436,4 @@ def fit_gap_table(
     bounds = np.cumsum(sizes)[:-1]  # index of the first unique value of each block after the first
     iso_cuts = [float(0.5 * (ux[b - 1] + ux[b])) for b in bounds]
     return GapTable(feature, tuple(iso_cuts), tuple(float(v) for v in vals),
-                    tuple(int(w) for w in wts), "isotonic", target, increasing, ctr)
+                    tuple(int(w) for w in wts), "isotonic", target, increasing, ctr, quantiles, source)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -31,7 +31,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from selector.decision import Decision, decide, threshold
 from selector.errors import ConfigError, UnknownNameError
-from selector.estimators import LossGapEstimator
+from selector.estimators import EmpiricalGap, LossGapEstimator
+from selector.features import Scores
 from selector.reward import RewardWeights, squared_l2
 
 __all__ = [
@@ -77,12 +78,12 @@ class Policy(Protocol):
 
     def decide(
         self, y_fast: ArrayLike, c_slow: float, weights: RewardWeights, *,
-        y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+        y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None, scores: Scores | None = None,
     ) -> Decision: ...
 
     def actions(
         self, y_fast: ArrayLike, c_slow: ArrayLike, weights: RewardWeights, *,
-        y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+        y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None, scores: Scores | None = None,
     ) -> Actions: ...
 
 
@@ -92,14 +93,16 @@ class _Fixed:
     model: Literal["fast", "slow"]
 
     def decide(self, y_fast: ArrayLike, c_slow: float, weights: RewardWeights, *,
-               y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None) -> Decision:
+               y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+               scores: Scores | None = None) -> Decision:
         if math.isinf(c_slow):
             return _unreachable(self.name, c_slow, weights)
         return Decision(self.model, None, threshold(c_slow, weights), float(c_slow), weights.lam,
                         self.name, None, f"policy '{self.name}' always uses the {self.model} model")
 
     def actions(self, y_fast: ArrayLike, c_slow: ArrayLike, weights: RewardWeights, *,
-                y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None) -> Actions:
+                y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+                scores: Scores | None = None) -> Actions:
         n = _rows(y_fast).shape[0]
         thr = _thresholds(c_slow, n, weights)
         return (np.isfinite(thr) & (self.model == "slow")).astype(np.int8)
@@ -137,7 +140,8 @@ class RandomPolicy:
         self._rng = np.random.default_rng(self.seed)
 
     def decide(self, y_fast: ArrayLike, c_slow: float, weights: RewardWeights, *,
-               y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None) -> Decision:
+               y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+               scores: Scores | None = None) -> Decision:
         # flip first, as actions() does for every step, so the two stay in step while unreachable
         slow = bool(self._rng.random() < self.p)
         if math.isinf(c_slow):
@@ -146,7 +150,8 @@ class RandomPolicy:
                         weights.lam, self.name, None, f"coin flip with p = {self.p:g}")
 
     def actions(self, y_fast: ArrayLike, c_slow: ArrayLike, weights: RewardWeights, *,
-                y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None) -> Actions:
+                y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+                scores: Scores | None = None) -> Actions:
         n = _rows(y_fast).shape[0]
         thr = _thresholds(c_slow, n, weights)
         return ((self._rng.random(n) < self.p) & np.isfinite(thr)).astype(np.int8)
@@ -184,14 +189,16 @@ class OraclePolicy:
         return np.asarray(squared_l2(y_fast, y_true)) - np.asarray(squared_l2(y_slow, y_true))
 
     def decide(self, y_fast: ArrayLike, c_slow: float, weights: RewardWeights, *,
-               y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None) -> Decision:
+               y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+               scores: Scores | None = None) -> Decision:
         gap = float(self.gaps(y_fast, y_slow, y_true))
         if math.isinf(c_slow):
             return _unreachable(self.name, c_slow, weights, f"true_gap:{self.reference}", gap)
         return decide(gap, c_slow, weights, estimator=f"true_gap:{self.reference}", policy=self.name)
 
     def actions(self, y_fast: ArrayLike, c_slow: ArrayLike, weights: RewardWeights, *,
-                y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None) -> Actions:
+                y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+                scores: Scores | None = None) -> Actions:
         yf = _rows(y_fast)
         gaps = np.asarray(self.gaps(yf, _rows(y_slow) if y_slow is not None else None,
                                     _rows(y_true) if y_true is not None else None))
@@ -201,34 +208,65 @@ class OraclePolicy:
 
 @dataclass
 class SelectorPolicy:
-    """**Our Selector**: Lemma 1 with the loss gap estimated from the fast output alone.
+    """**Our Selector**: Lemma 1 with the loss gap estimated from the fast tier's output alone.
 
-    The estimator is any :class:`selector.estimators.LossGapEstimator` (a paper bound or the empirical
-    table). ``loss_gaps`` exposes the score so wrappers (the budget) can reuse it.
+    The estimator is any :class:`selector.estimators.LossGapEstimator` (a paper bound, or the empirical table
+    keyed on a feature of ``y_fast`` or on a score the fast tier emits, passed as ``scores``).
+    ``loss_gaps`` exposes the estimate so wrappers (the budget) can reuse it.
+
+    ``target_share`` replaces Lemma 1's threshold by a cut on the estimator's score: the quantile of the
+    calibration scores above which that share of the calibration frames lies (as routers calibrate a
+    threshold for a share of strong-model calls). It needs an empirical table with score quantiles; the
+    frames it offloads are still those with the largest estimated gaps, only their number is fixed instead
+    of priced. The slow tier being unreachable still keeps every answer local.
     """
 
     estimator: LossGapEstimator
     name: str = ""
     privileged: bool = False
+    target_share: float | None = None
+    _cut: float | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.name:
             self.name = f"selector:{self.estimator.name}"
+        if self.target_share is not None:
+            if not (isinstance(self.estimator, EmpiricalGap) and 0 <= self.target_share <= 1):
+                raise ConfigError("target_share needs an empirical table and a share in [0, 1]")
+            self._cut = self.estimator.table.feature_at_share(self.target_share)
 
-    def loss_gaps(self, y_fast: ArrayLike) -> NDArray[np.float64]:
-        return np.asarray(self.estimator.estimate(_rows(y_fast)), dtype=float).reshape(-1)
+    def loss_gaps(self, y_fast: ArrayLike, scores: Scores | None = None) -> NDArray[np.float64]:
+        return np.asarray(self.estimator.estimate(_rows(y_fast), scores), dtype=float).reshape(-1)
 
     def decide(self, y_fast: ArrayLike, c_slow: float, weights: RewardWeights, *,
-               y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None) -> Decision:
-        gap = float(self.estimator.estimate(np.asarray(y_fast, dtype=float)))
+               y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+               scores: Scores | None = None) -> Decision:
+        y = np.asarray(y_fast, dtype=float)
+        gap = float(self.estimator.estimate(y, scores))
+        label, value = self.estimator.score(y, scores)
         if math.isinf(c_slow):
-            return _unreachable(self.name, c_slow, weights, self.estimator.name, gap)
-        return decide(gap, c_slow, weights, estimator=self.estimator.name, policy=self.name)
+            d = _unreachable(self.name, c_slow, weights, self.estimator.name, gap)
+            return replace(d, score=label, score_value=float(value), target_share=self.target_share,
+                           score_threshold=self._cut)
+        if self._cut is None or self.target_share is None:
+            return decide(gap, c_slow, weights, estimator=self.estimator.name, policy=self.name, score=label,
+                          score_value=float(value))
+        slow = float(value) > self._cut
+        cmp = ">" if slow else "<="
+        reason = (f"target slow share {100 * self.target_share:.3g}%: {label} = {float(value):.4g} {cmp} "
+                  f"{self._cut:.4g}, the cut above which that share of the calibration frames lies "
+                  f"(estimated loss gap {gap:.4g})")
+        return Decision("slow" if slow else "fast", gap, threshold(c_slow, weights), float(c_slow), weights.lam,
+                        self.name, self.estimator.name, reason, label, float(value), self.target_share, self._cut)
 
     def actions(self, y_fast: ArrayLike, c_slow: ArrayLike, weights: RewardWeights, *,
-                y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None) -> Actions:
-        gaps = self.loss_gaps(y_fast)
+                y_slow: ArrayLike | None = None, y_true: ArrayLike | None = None,
+                scores: Scores | None = None) -> Actions:
+        gaps = self.loss_gaps(y_fast, scores)
         thr = _thresholds(c_slow, gaps.size, weights)
+        if self._cut is not None:
+            _, value = self.estimator.score(_rows(y_fast), scores)
+            return (np.isfinite(thr) & (np.asarray(value, dtype=float).reshape(-1) > self._cut)).astype(np.int8)
         return (np.isfinite(thr) & (gaps > thr)).astype(np.int8)
 
 

@@ -315,8 +315,11 @@ def test_load_rejects_other_formats_and_versions(tmp_path):
         Calibration.load(_write(tmp_path, {**good, "format": "something.else"}))
     with pytest.raises(SchemaError, match="not a selector calibration"):
         Calibration.load(_write(tmp_path, [1, 2, 3]))
-    with pytest.raises(SchemaError, match="schema_version 2 is not supported"):
-        Calibration.load(_write(tmp_path, {**good, "schema_version": 2}))
+    with pytest.raises(SchemaError, match="schema_version 3 is not supported"):
+        Calibration.load(_write(tmp_path, {**good, "schema_version": 3}))
+    # a version-1 file (before score-keyed tables) still loads
+    old = {**good, "schema_version": 1}
+    assert Calibration.load(_write(tmp_path, old)).epsilon == 0.1
     no_version = dict(good)
     del no_version["schema_version"]
     with pytest.raises(SchemaError, match="schema_version None"):

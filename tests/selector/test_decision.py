@@ -103,9 +103,13 @@ def test_decision_json_round_trip_finite():
     d = decide(0.02, 2.5, W, estimator="lr_bound", policy="selector:lr_bound")
     data = _assert_strict_json(d.to_json())
     assert data == d.to_dict()
-    assert set(data) == {"model", "loss_gap", "threshold", "c_slow", "lam", "policy", "estimator", "reason"}
+    assert set(data) == {"model", "loss_gap", "threshold", "c_slow", "lam", "policy", "estimator", "reason",
+                         "score", "score_value", "target_share", "score_threshold"}
     assert Decision.from_dict(data) == d
     assert Decision.from_dict(d.to_dict()) == d
+    scored = decide(0.02, 2.5, W, estimator="empirical", score="score:gap_head", score_value=-6.5)
+    assert Decision.from_dict(_assert_strict_json(scored.to_json())) == scored
+    assert "from score:gap_head = -6.5" in scored.reason
 
 
 def test_decision_json_round_trip_writes_inf_as_null():
