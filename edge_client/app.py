@@ -46,6 +46,10 @@ class PredictionOut(BaseModel):
     normalized: dict[str, float]
 
 
+class FastPredictionOut(PredictionOut):
+    scores: dict[str, float] | None = None
+
+
 class DecisionOut(BaseModel):
     model: Literal["fast", "slow"]
     loss_gap: float | None
@@ -55,13 +59,17 @@ class DecisionOut(BaseModel):
     policy: str
     estimator: str | None
     reason: str
+    score: str | None = None
+    score_value: float | None = None
+    target_share: float | None = None
+    score_threshold: float | None = None
 
 
 class EdgeInferResponse(BaseModel):
     model: Literal["fast", "slow"]
     prediction: PredictionOut
     decision: DecisionOut
-    fast: PredictionOut
+    fast: FastPredictionOut
     slow: dict[str, Any] | None
     degraded: bool
     degraded_reason: str | None
@@ -181,6 +189,8 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
         policy: Annotated[PolicyName | None, Query(description="selector, fast, slow or random")] = None,
         estimator: Annotated[EstimatorName | None, Query(description="empirical, dnn_bound or lr_bound")] = None,
         lam: Annotated[float | None, Query(gt=0, description="lambda = beta / alpha, per second of c_slow")] = None,
+        target_share: Annotated[float | None, Query(ge=0, le=1, description="instead of lambda: the share of "
+                                                    "frames to offload (selector only)")] = None,
     ) -> dict[str, Any]:
         """Answer one frame (PNG/JPEG body or multipart upload) with the fast model and, if it pays, the cloud."""
         svc = service()
@@ -196,7 +206,7 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
             ctype = request.headers.get("content-type", "image/png").split(";")[0].strip().lower()
             if ctype == "multipart/form-data":
                 ctype = "image/png" if data[:4] == b"\x89PNG" else "image/jpeg"
-            result = await svc.infer(data, ctype, Overrides(policy, estimator, lam))
+            result = await svc.infer(data, ctype, Overrides(policy, estimator, lam, target_share))
         finally:
             state["in_flight"] -= 1
         metrics.record(svc, result, "http")
@@ -211,7 +221,8 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     async def readyz() -> dict[str, Any]:
         """Model loaded and warm."""
         svc = service()
-        return {"status": "ready", "model": "resnet18-int8", "cloud": svc.breaker.state(time.monotonic()),
+        return {"status": "ready", "model": getattr(svc.fast, "identity", None) or "fast",
+                "cloud": svc.breaker.state(time.monotonic()),
                 "c_slow_s": svc.c_slow() if svc.tracker.reachable else None}
 
     @app.get("/v1/telemetry")

@@ -27,9 +27,19 @@ from edge_client.breaker import CircuitBreaker
 from edge_client.cloud import CloudClient, CloudError, CloudPrediction
 from edge_client.settings import EdgeSettings
 from perception.preprocess import decode_image
-from selector import Calibration, CostTracker, Decision, Policy, RandomPolicy, RewardWeights, make_policy
+from selector import (
+    Calibration,
+    CalibrationError,
+    CostTracker,
+    Decision,
+    Policy,
+    RandomPolicy,
+    RewardWeights,
+    make_policy,
+)
+from selector.features import score_name
 
-__all__ = ["EdgeResult", "EdgeService", "Overrides"]
+__all__ = ["EdgeResult", "EdgeService", "Overrides", "check_calibration"]
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +51,7 @@ class Overrides:
     policy: str | None = None
     estimator: str | None = None
     lam: float | None = None
+    target_share: float | None = None
 
 
 @dataclass
@@ -61,8 +72,27 @@ class EdgeResult:
                 "degraded_reason": self.degraded_reason, "latency_ms": self.latency_ms, "frame": self.frame}
 
 
-def _pred(d_m: float, theta_deg: float, d: float, th: float) -> dict[str, Any]:
-    return {"d_m": d_m, "theta_deg": theta_deg, "normalized": {"d": d, "theta": th}}
+def _pred(d_m: float, theta_deg: float, d: float, th: float, scores: dict[str, float] | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {"d_m": d_m, "theta_deg": theta_deg, "normalized": {"d": d, "theta": th}}
+    if scores is not None:
+        out["scores"] = dict(scores)
+    return out
+
+
+def check_calibration(calibration: Calibration, fast: Any) -> None:
+    """Refuse a calibration whose table reads a score this fast tier does not emit, or was fitted on another
+    model's scores: its gap estimates would be meaningless (raises :class:`selector.CalibrationError`)."""
+    table = calibration.table
+    if table is None:
+        return
+    name = score_name(table.feature)
+    if name is None:
+        return
+    emitted = tuple(getattr(fast, "score_names", ()))
+    if name not in emitted:
+        raise CalibrationError(f"the selector calibration is keyed on the fast tier's score {name!r}, which this "
+                               f"fast model does not emit (it emits: {', '.join(emitted) or 'none'})")
+    table.check_source(getattr(fast, "identity", None))
 
 
 @dataclass
@@ -81,6 +111,7 @@ class EdgeService:
     """Owns the fast predictor, the policies, the cost tracker, the breaker and the cloud client."""
 
     def __init__(self, settings: EdgeSettings, fast: Any, cloud: CloudClient, calibration: Calibration) -> None:
+        check_calibration(calibration, fast)
         self.settings = settings
         self.fast = fast
         self.cloud = cloud
@@ -93,7 +124,7 @@ class EdgeService:
         self.breaker = CircuitBreaker(failures_to_open=settings.breaker_failures, reset_after=settings.breaker_reset_s)
         self.stats = _Stats()
         self._random = RandomPolicy(p=0.5, seed=settings.random_seed)
-        self._selectors: dict[str, Policy] = {}
+        self._selectors: dict[tuple[str, float | None], Policy] = {}
         self._fixed = {"fast": make_policy("fast"), "slow": make_policy("slow")}
         self._last_frame: tuple[bytes, str] | None = None
         self._prober: asyncio.Task[None] | None = None
@@ -101,12 +132,13 @@ class EdgeService:
 
     # -- policies ---------------------------------------------------------------------------------
 
-    def policy(self, name: str, estimator: str) -> Policy:
+    def policy(self, name: str, estimator: str, target_share: float | None = None) -> Policy:
         if name == "selector":
-            if estimator not in self._selectors:
-                self._selectors[estimator] = make_policy("selector", estimator=self.calibration.estimator(estimator),
-                                                         name=f"selector:{estimator}")
-            return self._selectors[estimator]
+            key = (estimator, target_share)
+            if key not in self._selectors:
+                self._selectors[key] = make_policy("selector", estimator=self.calibration.estimator(estimator),
+                                                   name=f"selector:{estimator}", target_share=target_share)
+            return self._selectors[key]
         if name == "random":
             return self._random
         return self._fixed[name]
@@ -185,12 +217,13 @@ class EdgeService:
         [fp] = await asyncio.to_thread(self.fast.predict, [pil])
         t1 = time.perf_counter()
         self._last_frame = (image, content_type)
-        policy = self.policy(o.policy or s.policy, o.estimator or s.estimator)
+        share = o.target_share if o.target_share is not None else s.target_slow_share
+        policy = self.policy(o.policy or s.policy, o.estimator or s.estimator, share)
         weights = RewardWeights.from_lambda(o.lam if o.lam is not None else s.lam)
         c_slow = self.c_slow()
-        decision = policy.decide(fp.vector, c_slow, weights)
+        decision = policy.decide(fp.vector, c_slow, weights, scores=fp.scores)
         t2 = time.perf_counter()
-        fast = _pred(fp.d_m, fp.theta_deg, *fp.normalized)
+        fast = _pred(fp.d_m, fp.theta_deg, *fp.normalized, getattr(fp, "scores", None))
         slow, used, model = None, fast, "fast"
         degraded, reason = False, None
         cloud_ms = 0.0
@@ -213,7 +246,7 @@ class EdgeService:
         self.stats.latencies.append(total)
         latency = {"fast_ms": 1e3 * (t1 - t0), "fast_inference_ms": fp.timings.inference_ms,
                    "decision_ms": 1e3 * (t2 - t1), "cloud_ms": cloud_ms, "total_ms": total}
-        prediction = {k: v for k, v in used.items() if k != "server_timings"}
+        prediction = {k: v for k, v in used.items() if k not in ("server_timings", "scores")}
         return EdgeResult(model, prediction, decision, fast, slow, degraded, reason, latency, frame)
 
     # -- telemetry ------------------------------------------------------------------------------------------

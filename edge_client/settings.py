@@ -11,7 +11,13 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from serving.zenoh_util import ZenohSettings
 
-__all__ = ["EdgeSettings"]
+__all__ = ["DEFAULT_LAM", "EdgeSettings"]
+
+#: The edge's default lambda = beta / alpha (loss units per second of c_slow). The paper's beta (3e-4) makes
+#: every cloud call pay at the latencies measured here, so the selector would offload every frame; at this
+#: lambda it grades: with a c_slow of about 50 ms the threshold lies inside the fast tier's range of
+#: estimated gaps (see README, "The DNN scenario").
+DEFAULT_LAM = 0.02
 
 PolicyName = Literal["selector", "fast", "slow", "random"]
 EstimatorName = Literal["empirical", "dnn_bound", "lr_bound"]
@@ -45,7 +51,10 @@ class EdgeSettings(BaseSettings):
     # the policy
     policy: PolicyName = "selector"
     estimator: EstimatorName = "empirical"
-    lam: float = Field(3e-4, gt=0, description="lambda = beta / alpha: loss units per second of c_slow")
+    lam: float = Field(DEFAULT_LAM, gt=0, description="lambda = beta / alpha: loss units per second of c_slow")
+    target_slow_share: float | None = Field(
+        None, ge=0, le=1, description="instead of lambda: offload this share of frames, those with the highest "
+        "estimated gaps (a cut on the score at the calibration frames' quantile)")
     random_seed: int = 0
     calibration: Path | None = Field(None, description="selector calibration JSON (default: the shipped one)")
 

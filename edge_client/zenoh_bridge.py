@@ -183,4 +183,6 @@ def _overrides(header: FrameHeader | None) -> Overrides:
                               f"not {header.estimator!r}")
     if header.lam is not None and not (header.lam > 0 and math.isfinite(header.lam)):
         raise InvalidOverride(f"lam must be a finite number > 0, not {header.lam!r}")
-    return Overrides(header.policy, header.estimator, header.lam)
+    if header.target_share is not None and not 0 <= header.target_share <= 1:
+        raise InvalidOverride(f"target_share must lie in [0, 1], not {header.target_share!r}")
+    return Overrides(header.policy, header.estimator, header.lam, header.target_share)

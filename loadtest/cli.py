@@ -26,6 +26,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from edge_client.settings import DEFAULT_LAM
+
 __all__ = ["main"]
 
 POLICIES = ("fast", "slow", "random", "selector:empirical", "selector:dnn_bound")
@@ -84,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=_positive(float), default=None, help="stop each run after this many seconds")
     r.add_argument("--policies", default=",".join(POLICIES), help="comma-separated policies")
     r.add_argument("--warmup", type=int, default=5, help="unrecorded requests before each run")
-    r.add_argument("--lam", type=_positive(float), default=3e-4, help="lambda = beta / alpha of the main runs")
+    r.add_argument("--lam", type=_positive(float), default=DEFAULT_LAM,
+                   help="lambda = beta / alpha of the main runs (the edge's default)")
     r.add_argument("--alpha", type=_positive(float), default=1.0, help="weight on loss in Eq. 1")
     r.add_argument("--sweep", default="1e-3,3e-3,1e-2,3e-2,1e-1",
                    help="lambdas of the selector sweep (comma-separated; 'none' to skip)")
@@ -133,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     fa.add_argument("--soak", type=float, default=0.0, help="seconds of a final steady phase (memory soak)")
     fa.add_argument("--bandwidth", default=None, help="uplink rate during the run (default: unshaped)")
     fa.add_argument("--policy", default="selector:empirical", help="the edge's policy for the run")
-    fa.add_argument("--lam", type=_positive(float), default=3e-4, help="lambda = beta / alpha")
+    fa.add_argument("--lam", type=_positive(float), default=DEFAULT_LAM, help="lambda = beta / alpha")
     fa.add_argument("--flood", type=_positive(int), default=16, help="clients flooding the cloud")
     fa.add_argument("--out", type=Path, default=Path("runs/faults"), help="folder for the results")
     bs.add_parser("cleanup", help="remove namespaces and links a killed run left behind")
@@ -230,7 +233,12 @@ def cmd_run(args: argparse.Namespace) -> int:
                                             warmup=args.warmup, timeout=args.timeout, quiet=args.quiet,
                                             session=getattr(args, "session", None))
     weights = RewardWeights(alpha=args.alpha, beta=args.lam * args.alpha)
-    report = analyze(runs, frames.truth, y_slow, weights, sweep={k: float(p["lam"]) for k, p in sweep_params.items()})
+    lam_of = {k: float(p["lam"]) for k, p in sweep_params.items()}
+    # Theorem 1: scored against ground truth (the oracle knows it); Lemma 1: against the slow reference pass
+    # (the oracle knows the slow output, the paper's oracle)
+    report = analyze(runs, frames.truth, y_slow, weights, sweep=lam_of)
+    report["accounting"] = "theorem1"
+    report["lemma1"] = analyze(runs, y_slow, y_slow, weights, sweep=lam_of) | {"accounting": "lemma1"}
     report.update(stream=frames.describe(), load=load.describe(), edge=edge, cloud=cloud,
                   reference={"cloud_server_ms_p50": float(np.median(server_ms))})
     _write(args.out, report, runs)
@@ -295,14 +303,27 @@ def _f(x: Any, spec: str, scale: float = 1.0) -> str:
     return "n/a" if x is None else format(scale * x, spec)
 
 
+ACCOUNTING_NAMES = {"theorem1": "Theorem 1: loss against ground truth; the oracle knows the truth",
+                    "lemma1": "Lemma 1: loss against the slow reference output; the oracle knows the slow output"}
+
+
 def format_report(report: dict[str, Any]) -> str:
+    """Both accountings, Theorem 1 first (the report's top level), then Lemma 1 (``report["lemma1"]``)."""
+    parts = [_format_one(report)]
+    if "lemma1" in report:
+        parts.append(_format_one(report["lemma1"]))
+    return "\n\n".join(parts)
+
+
+def _format_one(report: dict[str, Any]) -> str:
     from scenarios.report import format_headlines
 
+    acc = report.get("accounting", "theorem1")
     head = (f"{'policy':<28} {'sent':>5} {'ok':>5} {'fail':>4} {'drop':>4} {'degr':>4} {'slow':>7} {'mean loss':>10} "
             f"{'gap to slow':>11} {'cost ms':>8} {'reward/frame':>13} {'p50 ms':>7} {'p99 ms':>7} {'c_slow ms':>9}")
-    lines = [f"alpha = {report['weights']['alpha']:g}, beta = {report['weights']['beta']:g}; "
-             f"{report['frames']} frames; loss against ground truth, cost = the edge's time per request", head,
-             "-" * len(head)]
+    lines = [f"== {ACCOUNTING_NAMES[acc]} ==",
+             f"alpha = {report['weights']['alpha']:g}, beta = {report['weights']['beta']:g}; "
+             f"{report['frames']} frames; cost = the edge's time per request", head, "-" * len(head)]
     for name, s in report["policies"].items():
         lines.append(
             f"{name:<28} {s['sent']:>5} {s['answered']:>5} {s['failed']:>4} {s['dropped']:>4} {s['degraded']:>4} "
@@ -332,7 +353,7 @@ def cmd_throughput(args: argparse.Namespace) -> int:
 
     frames = generated_stream(args.frames, seed=11)
     args.out.mkdir(parents=True, exist_ok=True)
-    policy = _policy_params(args.policy, 3e-4)
+    policy = _policy_params(args.policy, DEFAULT_LAM)
     with _target(args, args.out) as (edge, _cloud, _token):
         result = measure_throughput(edge, frames.frames, args.rates, seconds=args.seconds, params=policy,
                                     threads=args.threads, timeout=args.timeout, local=not args.edge)

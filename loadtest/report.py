@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 from loadtest.generator import Record
 from selector import RewardWeights
 from selector.benchmark import REALIZABLE_BASELINES, headline
+from selector.ranking import sweep_apgr
 
 __all__ = ["PolicyStats", "analyze", "apgr", "oracle_replay", "per_request", "policy_stats"]
 
@@ -85,9 +86,13 @@ class PolicyStats:
     slow_share: float
     mean_loss: float
     step_loss_std: float
+    step_loss_p25: float
+    step_loss_p75: float
     mean_gap_to_slow: float
     mean_cost: float
     step_cost_std: float
+    step_cost_p25: float
+    step_cost_p75: float
     mean_reward: float
     total_reward: float
     latency_ms_p50: float | None
@@ -112,6 +117,9 @@ def policy_stats(run: str, records: Sequence[Record], pr: PerRequest, n_frames: 
     def mean(a: NDArray[np.float64]) -> float:
         return float(a.mean()) if a.size else math.nan
 
+    def quant(a: NDArray[np.float64], q: float) -> float:
+        return float(np.quantile(a, q)) if a.size else math.nan
+
     from loadtest.zenoh_load import UNANSWERED
 
     dropped = sum(1 for r in records if r.error == UNANSWERED)
@@ -120,7 +128,9 @@ def policy_stats(run: str, records: Sequence[Record], pr: PerRequest, n_frames: 
         degraded=sum(1 for r in records if r.ok and r.degraded),
         slow_share=float(pr.slow.mean()) if n else math.nan,
         mean_loss=mean(pr.loss), step_loss_std=float(pr.loss.std()) if n else math.nan,
+        step_loss_p25=quant(pr.loss, 0.25), step_loss_p75=quant(pr.loss, 0.75),
         mean_gap_to_slow=mean(pr.gap), mean_cost=mean(pr.cost), step_cost_std=float(pr.cost.std()) if n else math.nan,
+        step_cost_p25=quant(pr.cost, 0.25), step_cost_p75=quant(pr.cost, 0.75),
         mean_reward=mean(pr.reward), total_reward=mean(pr.reward) * n_frames,
         latency_ms_p50=_q(pr.latency, 0.5), latency_ms_p90=_q(pr.latency, 0.9), latency_ms_p99=_q(pr.latency, 0.99),
         mean_c_slow_ms=1e3 * float(np.mean(c)) if c else None, lam=lams.pop() if len(lams) == 1 else None,
@@ -147,9 +157,11 @@ class OracleReplay:
     reward: NDArray[np.float64]
 
     def summary(self) -> dict[str, float]:
+        lq, cq = np.quantile(self.loss, [0.25, 0.75]), np.quantile(self.cost, [0.25, 0.75])
         return {"slow_share": float(self.actions.mean()), "mean_loss": float(self.loss.mean()),
-                "step_loss_std": float(self.loss.std()), "mean_cost": float(self.cost.mean()),
-                "step_cost_std": float(self.cost.std()), "mean_reward": float(self.reward.mean())}
+                "step_loss_std": float(self.loss.std()), "step_loss_p25": float(lq[0]), "step_loss_p75": float(lq[1]),
+                "mean_cost": float(self.cost.mean()), "step_cost_std": float(self.cost.std()),
+                "step_cost_p25": float(cq[0]), "step_cost_p75": float(cq[1]), "mean_reward": float(self.reward.mean())}
 
 
 def oracle_replay(runs: Mapping[str, Sequence[Record]], truth: NDArray[np.float64], y_slow: NDArray[np.float64],
@@ -191,17 +203,8 @@ def apgr(points: Sequence[tuple[float, float]], loss_fast: float, loss_slow: flo
 
     >>> apgr([(0.5, 0.5)], loss_fast=1.0, loss_slow=0.0)["apgr"]   # on the random-routing line
     0.5
-    >>> apgr([(0.2, 0.2)], loss_fast=1.0, loss_slow=0.0)["apgr"]   # 80% of the gap at 20% of the calls
-    0.8
     """
-    if not loss_fast > loss_slow:
-        return {"apgr": None, "curve": [], "reason": "the slow model is not better than the fast one here"}
-    pts = sorted((float(s), (loss_fast - float(loss)) / (loss_fast - loss_slow)) for s, loss in points)
-    curve = [(0.0, 0.0), *pts, (1.0, 1.0)]
-    x = np.array([c[0] for c in curve])
-    y = np.array([c[1] for c in curve])
-    area = float(np.sum(np.diff(x) * (y[1:] + y[:-1]) / 2))
-    return {"apgr": round(area, 12), "curve": [{"slow_share": a, "pgr": b} for a, b in curve]}
+    return sweep_apgr(points, loss_fast, loss_slow)
 
 
 def analyze(

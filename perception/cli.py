@@ -2,11 +2,11 @@
 
     edgecloud-perception generate --split test --n 200 --out data/test        # PNGs + TaxiNet labels.csv
     edgecloud-perception generate --sequence --frames 300 --out data/run      # a taxiing run, frame by frame
-    edgecloud-perception install --from runs/train                            # trained weights -> assets
-    edgecloud-perception quantize                                             # int8 twin, calibrated
+    edgecloud-perception install --from runs/models/assets                    # a training run -> shipped
     edgecloud-perception evaluate --n 2000                                    # MSE / RMSE, per condition
-    edgecloud-perception bench                                                # fp32 vs int8 latency
+    edgecloud-perception bench                                                # fast vs slow latency
     edgecloud-perception calibrate                                            # the selector's calibration
+    edgecloud-perception gap-analysis --n 4000                                # can a score rank the gap?
 
 Every command prints a table and, with ``--json FILE``, writes its figures as JSON.
 """
@@ -70,91 +70,68 @@ def cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- install / quantize ------------------------------------------------------------------------------
+# -- install -----------------------------------------------------------------------------------------------
 
 def cmd_install(args: argparse.Namespace) -> int:
-    """Copy a training run's weights and record into the assets folder (the model card's training part)."""
+    """Copy a training run's assets (the weights its model card names, the card, the calibration) into place."""
     src = Path(args.source)
-    weights, record = src / "resnet18_taxinet_fp32.pt", src / "training.json"
-    for p in (weights, record):
-        if not p.is_file():
-            raise PerceptionError(f"{p} not found: run edgecloud-train --out {src} first")
+    card_path = src / "model_card.json"
+    if not card_path.is_file():
+        raise PerceptionError(f"{card_path} not found: run edgecloud-train first (it writes OUT/assets)")
+    card = json.loads(card_path.read_text())
+    if "models" not in card:
+        raise PerceptionError(f"{card_path} has no 'models' section")
+    files = [str(m["weights"]) for m in card["models"].values()] + ["model_card.json"]
+    if (src / "selector_calibration.json").is_file():
+        files.append("selector_calibration.json")
+    for name in files:
+        if not (src / name).is_file():
+            raise PerceptionError(f"{src / name} not found")
     assets = _assets(args.assets)
     assets.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(weights, assets / weights.name)
-    data = json.loads(record.read_text())
-    card = {"model": "torchvision resnet18(weights=None), 2-output regression head (d/10, theta/30)",
-            "preprocess": data["preprocess"], "training": data}
-    (assets / "model_card.json").write_text(json.dumps(card, indent=2) + "\n")
-    print(f"installed {weights.name} ({weights.stat().st_size / 1e6:.1f} MB) and model_card.json into {assets}")
-    return 0
-
-
-def _calibration_inputs(pre: Any, n: int, seed: int) -> np.ndarray:
-    from perception.dataset import generate
-
-    images, _ = generate("calibration", n, seed=seed)
-    return pre.batch(images)
-
-
-def cmd_quantize(args: argparse.Namespace) -> int:
-    import torch
-
-    from perception.models import FAST_WEIGHTS, ModelCard, build_fast, load_slow, predict_numpy
-    from perception.preprocess import Preprocessor
-
-    assets = _assets(args.assets)
-    card = ModelCard.load(assets / "model_card.json")
-    pre = Preprocessor.from_dict(card.data["preprocess"])
-    torch.set_num_threads(args.threads)
-    slow = load_slow(assets / "resnet18_taxinet_fp32.pt")
-    x = _calibration_inputs(pre, args.n_calibration, args.seed)
-    t0 = time.perf_counter()
-    fast = build_fast(slow.state_dict(), torch.from_numpy(x))
-    dt = time.perf_counter() - t0
-    out = assets / FAST_WEIGHTS.name
-    torch.save(fast.state_dict(), out)
-    diff = np.abs(predict_numpy(fast, x) - predict_numpy(slow, x))
-    record = {"method": "eager static post-training quantization, torchvision quantizable ResNet-18",
-              "engine": "x86", "calibration_split": "calibration", "n_calibration": args.n_calibration,
-              "seed": args.seed, "seconds": dt, "mean_abs_output_diff_normalized": float(diff.mean()),
-              "size_mb": out.stat().st_size / 1e6}
-    _update_card(assets, "quantization", record)
-    print(f"int8 model calibrated on {args.n_calibration} images in {dt:.1f} s; wrote {out} "
-          f"({record['size_mb']:.1f} MB); mean |int8 - fp32| on them = {diff.mean():.4f} (normalized)")
+    for name in files:
+        shutil.copyfile(src / name, assets / (name + ".tmp"))
+        (assets / (name + ".tmp")).replace(assets / name)
+    stale = [p for p in assets.glob("*.pt") if p.name not in files]
+    for p in stale:
+        p.unlink()
+    print(f"installed {', '.join(files)} into {assets}" + (f"; removed {', '.join(p.name for p in stale)}"
+                                                           if stale else ""))
     return 0
 
 
 # -- evaluate -----------------------------------------------------------------------------------------
 
-def evaluate_models(assets: Path, n: int, seed: int, threads: int) -> dict[str, Any]:
-    """Both models on the first ``n`` test images: MSE (normalized), RMSE in m and deg, per condition."""
-    import torch
-
-    from perception.dataset import generate
-    from perception.predictor import Predictor
+def _errors(y: np.ndarray, y_true: np.ndarray, cond: np.ndarray) -> dict[str, dict[str, float]]:
     from perception.runway import D_NORM, THETA_NORM
 
-    torch.set_num_threads(threads)
-    images, poses = generate("test", n, seed=seed)
-    y_true = poses.targets.astype(np.float64)
-    out: dict[str, Any] = {"n": n, "split": "test", "seed": seed, "models": {}}
-    for kind in ("slow", "fast"):
-        p = Predictor.load(kind, assets=assets)
-        y = p.infer_tensor(p.preprocessor.batch(images)).astype(np.float64)
-        err = y - y_true
-        rows = {"all": np.ones(n, dtype=bool)} | {c: poses.condition == c for c in sorted(set(poses.condition))}
-        per = {}
-        for name, m in rows.items():
-            e = err[m]
-            per[name] = {"n": int(m.sum()), "mse_normalized": float(np.mean(np.square(e).sum(axis=1))),
-                         "rmse_d_m": float(np.sqrt(np.mean(np.square(e[:, 0]))) * D_NORM),
-                         "rmse_theta_deg": float(np.sqrt(np.mean(np.square(e[:, 1]))) * THETA_NORM)}
-        out["models"][kind] = per
+    err = y - y_true
+    rows = {"all": np.ones(len(y), dtype=bool)} | {c: cond == c for c in sorted(set(cond.tolist()))}
+    per = {}
+    for name, m in rows.items():
+        e = err[m]
+        per[name] = {"n": int(m.sum()), "mse_normalized": float(np.mean(np.square(e).sum(axis=1))),
+                     "rmse_d_m": float(np.sqrt(np.mean(np.square(e[:, 0]))) * D_NORM),
+                     "rmse_theta_deg": float(np.sqrt(np.mean(np.square(e[:, 1]))) * THETA_NORM)}
+    return per
+
+
+def evaluate_models(assets: Path, n: int, seed: int, threads: int) -> dict[str, Any]:
+    """Both tiers on the first ``n`` test images: MSE (normalized), RMSE in m and deg, per condition."""
+    from perception.predictor import Predictor
+    from perception.selector_calibration import paired_outputs
+
+    fast = Predictor.load("fast", assets=assets, threads=threads)
+    slow = Predictor.load("slow", assets=assets, threads=threads)
+    pairs = paired_outputs(fast, slow, "test", 0, n, seed=seed)
+    y_true, cond = pairs["y_true"], np.asarray(pairs["condition"]).astype(str)
+    out: dict[str, Any] = {"n": n, "split": "test", "seed": seed, "models": {
+        "slow": _errors(pairs["y_slow"], y_true, cond), "fast": _errors(pairs["y_fast"], y_true, cond)}}
     trivial = y_true - y_true.mean(axis=0)
     out["trivial_mse_normalized"] = float(np.mean(np.square(trivial).sum(axis=1)))
     s, f = out["models"]["slow"]["all"]["mse_normalized"], out["models"]["fast"]["all"]["mse_normalized"]
     out["fast_loss_increase"] = (f - s) / s
+    out["mean_loss_gap"] = float(np.mean(np.square(pairs["y_fast"] - pairs["y_slow"]).sum(axis=1)))
     return out
 
 
@@ -166,7 +143,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         for cond, r in per.items():
             print(f"{kind:<6} {cond:<10} {r['n']:>6} {r['mse_normalized']:>12.5f} {r['rmse_d_m']:>11.3f} "
                   f"{r['rmse_theta_deg']:>17.3f}")
-    print(f"fast (int8) loss vs slow (fp32): {100 * res['fast_loss_increase']:+.1f}%  (paper: +64%)")
+    print(f"fast tier's loss vs the slow model's: {100 * res['fast_loss_increase']:+.1f}%  (paper: +64%); "
+          f"mean loss gap L(y_fast, y_slow) {res['mean_loss_gap']:.2e}")
     _write_json(res, args.json)
     if args.record:
         _update_card(_assets(args.assets), "evaluation", res)
@@ -176,7 +154,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 # -- bench -------------------------------------------------------------------------------------------------
 
 def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0) -> dict[str, Any]:
-    """fp32 vs int8, side by side in one process with the same threads: batch-1 latency, batch-8 throughput."""
+    """The two tiers side by side in one process with the same threads: batch-1 latency of the model (every
+    head included; the fast tier also with its mirror pass, the two views as one batch of 2), batch-8
+    throughput."""
     import torch
 
     from perception.dataset import generate
@@ -185,33 +165,43 @@ def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0) -> dic
     torch.set_num_threads(threads)
     images, _ = generate("test", 16, seed=seed)
     preds = {k: Predictor.load(k, assets=assets) for k in ("slow", "fast")}
-    x = preds["slow"].preprocessor.batch(images)
-    res: dict[str, Any] = {"threads": threads, "repeats": repeats, "input": list(x.shape[1:]), "models": {}}
-    for p in preds.values():
+    xs = {k: p.preprocessor.batch(images) for k, p in preds.items()}
+    mirror = np.ascontiguousarray(np.concatenate([xs["fast"][:1], xs["fast"][:1, :, :, ::-1]]))
+    cases = {"slow": (preds["slow"], xs["slow"][:1]), "fast": (preds["fast"], xs["fast"][:1]),
+             "fast+mirror": (preds["fast"], mirror)}
+    res: dict[str, Any] = {"threads": threads, "repeats": repeats,
+                           "input": {k: list(x.shape[1:]) for k, x in xs.items()}, "models": {}}
+    for p, x in cases.values():
         for _ in range(5):
-            p.infer_tensor(x[:1])
-            p.infer_tensor(x[:8])
-    lat: dict[str, list[float]] = {k: [] for k in preds}
+            p.infer_tensor(x)
+    for k, p in preds.items():
+        for _ in range(3):
+            p.infer_tensor(xs[k][:8])
+    lat: dict[str, list[float]] = {k: [] for k in cases}
     thr: dict[str, list[float]] = {k: [] for k in preds}
-    # interleave the models so that drift in the machine's load hits both alike
+    # interleave the models so that drift in the machine's load hits all alike
     for _ in range(repeats):
-        for k, p in preds.items():
+        for k, (p, x) in cases.items():
             t = time.perf_counter()
-            p.infer_tensor(x[:1])
+            p.infer_tensor(x)
             lat[k].append(time.perf_counter() - t)
         for k, p in preds.items():
             t = time.perf_counter()
-            p.infer_tensor(x[:8])
+            p.infer_tensor(xs[k][:8])
             thr[k].append(8 / (time.perf_counter() - t))
-    for k in preds:
+    for k in cases:
         a = np.array(lat[k]) * 1e3
-        res["models"]["fp32" if k == "slow" else "int8"] = {
-            "batch1_latency_ms_p50": float(np.median(a)), "batch1_latency_ms_p90": float(np.quantile(a, 0.9)),
-            "batch1_latency_ms_mean": float(a.mean()), "batch8_images_per_s": float(np.median(thr[k]))}
-    f32, i8 = res["models"]["fp32"], res["models"]["int8"]
-    res["int8_over_fp32_latency"] = i8["batch1_latency_ms_p50"] / f32["batch1_latency_ms_p50"]
-    res["int8_over_fp32_throughput"] = i8["batch8_images_per_s"] / f32["batch8_images_per_s"]
-    res["int8_faster_by"] = 1 - res["int8_over_fp32_latency"]
+        res["models"][k] = {"batch1_latency_ms_p50": float(np.median(a)),
+                            "batch1_latency_ms_p90": float(np.quantile(a, 0.9)),
+                            "batch1_latency_ms_mean": float(a.mean())}
+        if k in thr:
+            res["models"][k]["batch8_images_per_s"] = float(np.median(thr[k]))
+    slow, fast = res["models"]["slow"], res["models"]["fast"]
+    res["fast_over_slow_latency"] = fast["batch1_latency_ms_p50"] / slow["batch1_latency_ms_p50"]
+    res["fast_mirror_over_slow_latency"] = (res["models"]["fast+mirror"]["batch1_latency_ms_p50"]
+                                            / slow["batch1_latency_ms_p50"])
+    res["fast_over_slow_throughput"] = fast["batch8_images_per_s"] / slow["batch8_images_per_s"]
+    res["fast_faster_by"] = 1 - res["fast_over_slow_latency"]
     return res
 
 
@@ -234,34 +224,74 @@ def cmd_bench(args: argparse.Namespace) -> int:
           f"({rend['images']} images)")
     res = bench_models(_assets(args.assets), args.threads, args.repeats)
     res["renderer"] = rend
-    print(f"models, input {res['input']}, {res['threads']} threads, {res['repeats']} interleaved repeats:")
-    print(f"{'model':<6} {'batch-1 p50 (ms)':>17} {'p90 (ms)':>9} {'batch-8 (img/s)':>16}")
+    print(f"models ({', '.join(f'{k} {v[1]}x{v[2]}' for k, v in res['input'].items())}), {res['threads']} threads, "
+          f"{res['repeats']} interleaved repeats:")
+    print(f"{'model':<12} {'batch-1 p50 (ms)':>17} {'p90 (ms)':>9} {'batch-8 (img/s)':>16}")
     for k, m in res["models"].items():
-        print(f"{k:<6} {m['batch1_latency_ms_p50']:>17.2f} {m['batch1_latency_ms_p90']:>9.2f} "
-              f"{m['batch8_images_per_s']:>16.1f}")
-    print(f"int8 / fp32: latency x{res['int8_over_fp32_latency']:.2f} ({100 * res['int8_faster_by']:.1f}% faster; "
-          f"paper: 47.21%), throughput x{res['int8_over_fp32_throughput']:.2f}")
+        b8 = f"{m['batch8_images_per_s']:>16.1f}" if "batch8_images_per_s" in m else f"{'':>16}"
+        print(f"{k:<12} {m['batch1_latency_ms_p50']:>17.2f} {m['batch1_latency_ms_p90']:>9.2f} {b8}")
+    print(f"fast / slow: latency x{res['fast_over_slow_latency']:.2f} ({100 * res['fast_faster_by']:.1f}% faster; "
+          f"paper: 47.21%), with the mirror pass x{res['fast_mirror_over_slow_latency']:.2f}; "
+          f"throughput x{res['fast_over_slow_throughput']:.2f}")
     _write_json(res, args.json)
     if args.record:
         _update_card(_assets(args.assets), "benchmark", res)
     return 0
 
 
-# -- calibrate ---------------------------------------------------------------------------------------------
+# -- calibrate / gap analysis -----------------------------------------------------------------------------------
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from perception.selector_calibration import calibrate_selector
+    from perception.predictor import Predictor
+    from perception.selector_calibration import CALIBRATION_IMAGES, calibrate_selector
 
-    cal, pairs = calibrate_selector(_assets(args.assets), n=args.n, seed=args.seed, delta=args.delta,
-                                    threads=args.threads)
-    out = Path(args.out) if args.out else _assets(args.assets) / "selector_calibration.json"
+    assets = _assets(args.assets)
+    fast = Predictor.load("fast", assets=assets, threads=args.threads)
+    slow = Predictor.load("slow", assets=assets, threads=args.threads)
+    split, start, n = CALIBRATION_IMAGES
+    cal, pairs = calibrate_selector(fast, slow, images=(split, start, args.n or n), seed=args.seed, delta=args.delta)
+    out = Path(args.out) if args.out else assets / "selector_calibration.json"
     cal.save(out)
     if args.pairs:
-        np.savez_compressed(args.pairs, y_fast=pairs["y_fast"], y_slow=pairs["y_slow"], y_true=pairs["y_true"],
-                            condition=pairs["condition"])
+        np.savez_compressed(args.pairs, **pairs)  # type: ignore[arg-type]
         print(f"wrote {args.pairs}")
     print(cal.summary())
     print(f"wrote {out}")
+    return 0
+
+
+def _ptq_twin(assets: Path, threads: int) -> Any:
+    """The slow model's weights quantized after training (static PTQ, observers on train images): the fast
+    tier this project shipped before it had its own network, kept as a comparison."""
+    import torch
+
+    from perception.dataset import generate
+    from perception.models import build_ptq_twin
+    from perception.predictor import Predictor
+
+    slow = Predictor.load("slow", assets=assets, threads=threads)
+    images, _ = generate("train", 512, seed=0)
+    model = build_ptq_twin(slow.model.state_dict(), torch.from_numpy(slow.preprocessor.batch(images)))
+    return Predictor(model, slow.preprocessor, "fast", identity="ptq-twin-of-" + str(slow.identity))
+
+
+def cmd_gap_analysis(args: argparse.Namespace) -> int:
+    from perception.gap_analysis import analyze, format_analysis
+    from perception.predictor import Predictor
+    from perception.selector_calibration import paired_outputs
+
+    assets = _assets(args.assets)
+    slow = Predictor.load("slow", assets=assets, threads=args.threads)
+    fast = _ptq_twin(assets, args.threads) if args.fast == "ptq" else Predictor.load("fast", assets=assets,
+                                                                                      threads=args.threads)
+    print(f"rendering {args.n} {args.split}-split images from {args.start} and running both tiers ...",
+          file=sys.stderr)
+    pairs = paired_outputs(fast, slow, args.split, args.start, args.n, seed=args.seed, mirror=not args.no_mirror)
+    res = analyze(pairs)
+    res |= {"split": args.split, "start": args.start, "seed": args.seed, "fast": fast.identity, "slow": slow.identity}
+    print(format_analysis(res, title=f"fast {fast.identity} vs slow {slow.identity} on {args.split} images "
+                                     f"{args.start}..{args.start + args.n}"))
+    _write_json(res, args.json)
     return 0
 
 
@@ -286,19 +316,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-occluder", action="store_true", help="sequence: no aircraft part in view")
     g.set_defaults(func=cmd_generate)
 
-    i = sub.add_parser("install", help="copy a training run's weights and record into the assets", formatter_class=fmt)
-    i.add_argument("--from", dest="source", default="runs/train", help="edgecloud-train's output folder")
+    i = sub.add_parser("install", help="make a training run's assets the shipped models", formatter_class=fmt)
+    i.add_argument("--from", dest="source", default="runs/models/assets", help="edgecloud-train's OUT/assets")
     i.add_argument("--assets", help=ASSETS_HELP)
     i.set_defaults(func=cmd_install)
 
-    q = sub.add_parser("quantize", help="build and save the int8 model (static PTQ)", formatter_class=fmt)
-    q.add_argument("--assets", help=ASSETS_HELP)
-    q.add_argument("--n-calibration", type=int, default=512, help="calibration-split images for the observers")
-    q.add_argument("--seed", type=int, default=0, help="dataset seed")
-    q.add_argument("--threads", type=int, default=2, help="torch threads")
-    q.set_defaults(func=cmd_quantize)
-
-    e = sub.add_parser("evaluate", help="both models on the test split", formatter_class=fmt)
+    e = sub.add_parser("evaluate", help="both tiers on the test split", formatter_class=fmt)
     e.add_argument("--assets", help=ASSETS_HELP)
     e.add_argument("--n", type=int, default=2000, help="test images")
     e.add_argument("--seed", type=int, default=0, help="dataset seed")
@@ -307,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--record", action="store_true", help="also store them in the model card")
     e.set_defaults(func=cmd_evaluate)
 
-    b = sub.add_parser("bench", help="fp32 vs int8 latency and throughput, and renderer speed", formatter_class=fmt)
+    b = sub.add_parser("bench", help="fast vs slow latency and throughput, and renderer speed", formatter_class=fmt)
     b.add_argument("--assets", help=ASSETS_HELP)
     b.add_argument("--threads", type=int, default=2, help="torch threads (the same for both models)")
     b.add_argument("--repeats", type=int, default=50, help="timed repetitions per measurement")
@@ -316,16 +339,30 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--record", action="store_true", help="also store them in the model card")
     b.set_defaults(func=cmd_bench)
 
-    c = sub.add_parser("calibrate", help="fit the selector's calibration on the calibration split",
+    c = sub.add_parser("calibrate", help="refit the selector's calibration on its calibration images",
                        formatter_class=fmt)
     c.add_argument("--assets", help=ASSETS_HELP)
-    c.add_argument("--n", type=int, default=4000, help="calibration-split images")
+    c.add_argument("--n", type=int, default=0, help="calibration images (0: the protocol's 4000)")
     c.add_argument("--seed", type=int, default=0, help="dataset seed")
     c.add_argument("--delta", type=float, default=0.05, help="share of pairs allowed outside Eq. coresetDNN")
     c.add_argument("--threads", type=int, default=2, help="torch threads")
     c.add_argument("--out", help="calibration JSON (default: ASSETS/selector_calibration.json)")
-    c.add_argument("--pairs", help="also save the (y_fast, y_slow, y_true) pairs as .npz")
+    c.add_argument("--pairs", help="also save the pairs (y_fast, y_slow, y_true, scores) as .npz")
     c.set_defaults(func=cmd_calibrate)
+
+    a = sub.add_parser("gap-analysis", help="how well each score the edge has ranks frames by the loss gap",
+                       formatter_class=fmt)
+    a.add_argument("--assets", help=ASSETS_HELP)
+    a.add_argument("--fast", choices=["shipped", "ptq"], default="shipped",
+                   help="the fast tier: the shipped one, or a PTQ int8 twin of the slow model's weights")
+    a.add_argument("--split", choices=["train", "calibration", "test"], default="test", help="which split")
+    a.add_argument("--start", type=int, default=0, help="first image of the split")
+    a.add_argument("--n", type=int, default=4000, help="images")
+    a.add_argument("--seed", type=int, default=0, help="dataset seed")
+    a.add_argument("--threads", type=int, default=2, help="torch threads")
+    a.add_argument("--no-mirror", action="store_true", help="skip the mirrored pass (and the mirror score)")
+    a.add_argument("--json", help="write the figures to this file")
+    a.set_defaults(func=cmd_gap_analysis)
     return p
 
 

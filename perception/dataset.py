@@ -41,6 +41,7 @@ __all__ = [
     "generate",
     "iter_generate",
     "read_folder",
+    "render_resized",
     "write_folder",
 ]
 
@@ -99,6 +100,25 @@ def iter_generate(
         # depends on where a request starts or stops
         images = r.render(poses, np.random.default_rng([seed, sp.index, chunk, 1]))
         yield images[lo:hi], poses[lo:hi]
+
+
+def render_resized(
+    split: str, start: int, n: int, seed: int, sizes: tuple[tuple[int, int], ...]
+) -> tuple[list[NDArray[np.uint8]], NDArray[np.float32], NDArray[np.str_]]:
+    """Images ``start`` to ``start + n`` of a split, resized (as the models' preprocessing does) to each of
+    ``sizes`` (``(height, width)``), with their targets and conditions. A module-level function so that a
+    process pool can render chunks in parallel."""
+    from perception.preprocess import Preprocessor
+
+    pres = [Preprocessor(h, w) for h, w in sizes]
+    outs: list[list[NDArray[np.uint8]]] = [[] for _ in sizes]
+    targets, conds = [], []
+    for images, poses in iter_generate(split, n, seed=seed, start=start):
+        for out, pre in zip(outs, pres, strict=True):
+            out.append(np.stack([pre.resize(im) for im in images]))
+        targets.append(poses.targets)
+        conds.append(poses.condition)
+    return [np.concatenate(o) for o in outs], np.concatenate(targets), np.concatenate(conds)
 
 
 def generate(

@@ -1,11 +1,13 @@
-"""The two perception models: the full ResNet-18 (slow, fp32) and its int8 twin (fast).
+"""The slow model (the full ResNet-18, fp32), the model card, and the PTQ twin kept for comparison.
 
 * :func:`build_slow` is ``torchvision.models.resnet18(weights=None)`` with a 2-output regression head
-  (``d / 10``, ``theta / 30``).
-* :func:`build_fast` turns the same weights into torchvision's quantizable ResNet-18, fuses conv+bn+relu,
-  calibrates activation ranges on calibration images and converts it to int8 (static post-training
-  quantization, the ``x86`` engine). Calibration images are rendered from a fixed seed, so the int8 model
-  is rebuilt identically at every start-up; :func:`load_fast` can also load a saved int8 state dict.
+  (``d / 10``, ``theta / 30``); :func:`load_slow` loads the shipped weights.
+* :func:`build_ptq_twin` turns the same weights into torchvision's quantizable ResNet-18, fuses
+  conv+bn+relu, calibrates activation ranges on given images and converts it to int8 (static post-training
+  quantization, the ``x86`` engine); :func:`load_fast` loads such a saved state dict. This was the fast tier
+  before it had a network of its own (:mod:`perception.fast_tier`): its error is input-independent
+  quantization noise, which ``edgecloud-perception gap-analysis --fast ptq`` shows.
+* :class:`ModelCard` reads ``model_card.json``: which weights, preprocessing and outputs each tier has.
 
 ``torch.ao.quantization`` still works in this torch but warns that it is deprecated in favour of torchao;
 :func:`quantization_warnings_filtered` silences exactly those warnings around the calls that raise them.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
 import json
 import warnings
 from collections.abc import Iterator
@@ -34,16 +37,16 @@ from perception.errors import ArtifactError
 __all__ = [
     "ASSETS",
     "ModelCard",
-    "build_fast",
+    "build_ptq_twin",
     "build_slow",
     "load_fast",
     "load_slow",
     "quantization_warnings_filtered",
+    "weights_identity",
 ]
 
 ASSETS = Path(__file__).parent / "assets"
 SLOW_WEIGHTS = ASSETS / "resnet18_taxinet_fp32.pt"
-FAST_WEIGHTS = ASSETS / "resnet18_taxinet_int8.pt"
 MODEL_CARD = ASSETS / "model_card.json"
 NUM_OUTPUTS = 2
 QUANT_ENGINE = "x86"
@@ -99,7 +102,7 @@ def _prepare(m: nn.Module) -> nn.Module:
     return m
 
 
-def build_fast(slow_state: dict[str, torch.Tensor], calibration_inputs: torch.Tensor, *,
+def build_ptq_twin(slow_state: dict[str, torch.Tensor], calibration_inputs: torch.Tensor, *,
                batch_size: int = 32) -> nn.Module:
     """Static int8 PTQ of the slow model's weights, calibrated on ``calibration_inputs`` (N, 3, H, W)."""
     m = _prepare(_quantizable(copy.deepcopy(slow_state)))
@@ -118,7 +121,7 @@ def load_slow(path: str | Path = SLOW_WEIGHTS) -> nn.Module:
     return m.eval()
 
 
-def load_fast(path: str | Path = FAST_WEIGHTS) -> nn.Module:
+def load_fast(path: str | Path) -> nn.Module:
     """The int8 model from a saved quantized state dict (the structure is rebuilt, then filled)."""
     state = _load_state(path)
     m = _prepare(_quantizable(build_slow().state_dict()))
@@ -139,9 +142,24 @@ def _load_state(path: str | Path) -> dict[str, Any]:
         raise ArtifactError(f"cannot load weights from {p}: {exc}") from exc
 
 
+def weights_identity(path: str | Path) -> str:
+    """``<file name>@sha256:<first 16 hex digits>``: which weights produced a score (see the calibration)."""
+    p = Path(path)
+    h = hashlib.sha256()
+    with p.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return f"{p.name}@sha256:{h.hexdigest()[:16]}"
+
+
 @dataclass(frozen=True)
 class ModelCard:
-    """How the shipped weights were made, and what they measured (``model_card.json``)."""
+    """How the shipped weights were made, and what they measured (``model_card.json``).
+
+    ``models`` has one entry per tier (``slow``, ``fast``): its ``architecture`` (``resnet18``, ``fast_tier``
+    or ``ptq_twin``), ``weights`` (a file name beside the card), ``preprocess`` (the input contract) and
+    ``outputs`` (column names: the regression, then any scores). ``data`` lists which images went where.
+    """
 
     data: dict[str, Any]
 
@@ -150,11 +168,27 @@ class ModelCard:
         p = Path(path)
         if not p.is_file():
             raise ArtifactError(f"model card not found: {p}")
-        return cls(json.loads(p.read_text()))
+        try:
+            data = json.loads(p.read_text())
+        except json.JSONDecodeError as exc:
+            raise ArtifactError(f"model card {p} is not valid JSON: {exc}") from exc
+        if not isinstance(data, dict) or not isinstance(data.get("models"), dict):
+            raise ArtifactError(f"model card {p} has no 'models' section (written by an older edgecloud?)")
+        return cls(data)
 
-    @property
-    def input_size(self) -> tuple[int, int]:
-        pre = self.data["preprocess"]
+    def model(self, kind: str) -> dict[str, Any]:
+        try:
+            entry = self.data["models"][kind]
+        except KeyError:
+            raise ArtifactError(f"the model card has no {kind!r} model (it has: "
+                                f"{', '.join(sorted(self.data['models']))})") from None
+        for key in ("architecture", "weights", "preprocess"):
+            if key not in entry:
+                raise ArtifactError(f"the model card's {kind!r} entry lacks {key!r}")
+        return dict(entry)
+
+    def input_size(self, kind: str) -> tuple[int, int]:
+        pre = self.model(kind)["preprocess"]
         return int(pre["height"]), int(pre["width"])
 
 

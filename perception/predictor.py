@@ -11,7 +11,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -22,11 +22,11 @@ from PIL import Image
 from torch import nn
 
 from perception.errors import ArtifactError
-from perception.models import FAST_WEIGHTS, MODEL_CARD, SLOW_WEIGHTS, ModelCard, load_fast, load_slow
+from perception.models import MODEL_CARD, ModelCard, load_fast, load_slow, weights_identity
 from perception.preprocess import Preprocessor
-from perception.runway import D_NORM, THETA_NORM
+from perception.runway import D_NORM, LABEL_BOX, THETA_NORM
 
-__all__ = ["Prediction", "Predictor", "StageTimings"]
+__all__ = ["Prediction", "Predictor", "StageTimings", "load_model"]
 
 ModelKind = Literal["fast", "slow"]
 ImageInput = bytes | Image.Image | NDArray[np.uint8]
@@ -48,12 +48,17 @@ class StageTimings:
 
 @dataclass(frozen=True, slots=True)
 class Prediction:
-    """One model's answer for one image, in physical units and normalized (``d / 10``, ``theta / 30``)."""
+    """One model's answer for one image, in physical units and normalized (``d / 10``, ``theta / 30``).
+
+    ``scores`` are the scalars a fast tier emits beside its answer (``{"gap_head": s}``), empty for the slow
+    model; the selector reads them by name.
+    """
 
     model: ModelKind
     d_m: float
     theta_deg: float
     timings: StageTimings
+    scores: dict[str, float] = field(default_factory=dict)
 
     @property
     def normalized(self) -> tuple[float, float]:
@@ -67,7 +72,29 @@ class Prediction:
     def to_dict(self) -> dict[str, Any]:
         d, th = self.normalized
         return {"model": self.model, "d_m": self.d_m, "theta_deg": self.theta_deg,
-                "normalized": {"d": d, "theta": th}, "timings": self.timings.to_dict()}
+                "normalized": {"d": d, "theta": th}, "scores": dict(self.scores), "timings": self.timings.to_dict()}
+
+
+def load_model(kind: str, folder: Path, card: ModelCard) -> tuple[nn.Module, Preprocessor, tuple[str, ...], str]:
+    """The model of tier ``kind`` described by the card: module, preprocessing, score names, identity."""
+    entry = card.model(kind)
+    pre = Preprocessor.from_dict(entry["preprocess"])
+    path = folder / str(entry["weights"])
+    arch = entry["architecture"]
+    if arch == "resnet18":
+        model = load_slow(path)
+    elif arch == "fast_tier":
+        from perception.fast_tier import load_fast_tier
+
+        model = load_fast_tier(path, hidden=int(entry.get("hidden", 128)), views=int(entry.get("views", 1)))
+    elif arch == "ptq_twin":
+        model = load_fast(path)
+    else:
+        raise ArtifactError(f"unknown architecture {arch!r} for the {kind} model (resnet18, fast_tier or ptq_twin)")
+    outputs = tuple(entry.get("outputs", ("d", "theta")))
+    if outputs[:2] != ("d", "theta"):
+        raise ArtifactError(f"the {kind} model's outputs must start with d, theta (card says {outputs})")
+    return model, pre, outputs[2:], weights_identity(path)
 
 
 class Predictor:
@@ -80,10 +107,18 @@ class Predictor:
         >>> p.d_m, p.theta_deg, p.timings.inference_ms            # doctest: +SKIP
     """
 
-    def __init__(self, model: nn.Module, preprocessor: Preprocessor, kind: ModelKind, *, threads: int | None = None):
+    def __init__(self, model: nn.Module, preprocessor: Preprocessor, kind: ModelKind, *, threads: int | None = None,
+                 score_names: Sequence[str] = (), identity: str | None = None, clip: bool = True):
         self.model = model.eval()
+        #: answers are clipped to the label box (no pose outside it is ever generated), which is what makes
+        #: the selector's M a physical bound on the loss gap
+        self.clip = clip
         self.preprocessor = preprocessor
         self.kind = kind
+        #: names of the output columns after ``d`` and ``theta``: the scores a fast tier emits
+        self.score_names = tuple(score_names)
+        #: which weights these are (file name and hash), for checking a calibration against them
+        self.identity = identity
         if threads is not None:
             torch.set_num_threads(threads)
         # Eager quantized modules are not re-entrant across threads; one forward at a time per model.
@@ -92,16 +127,11 @@ class Predictor:
     @classmethod
     def load(cls, kind: ModelKind, *, assets: str | Path | None = None, threads: int | None = None) -> Predictor:
         """The shipped model ``kind`` with the preprocessing recorded in its model card."""
-        folder = Path(assets) if assets is not None else MODEL_CARD.parent
-        card = ModelCard.load(folder / MODEL_CARD.name)
-        pre = Preprocessor.from_dict(card.data["preprocess"])
-        if kind == "slow":
-            model = load_slow(folder / SLOW_WEIGHTS.name)
-        elif kind == "fast":
-            model = load_fast(folder / FAST_WEIGHTS.name)
-        else:
+        if kind not in ("fast", "slow"):
             raise ArtifactError(f"unknown model kind {kind!r} (fast or slow)")
-        return cls(model, pre, kind, threads=threads)
+        folder = Path(assets) if assets is not None else MODEL_CARD.parent
+        model, pre, scores, identity = load_model(kind, folder, ModelCard.load(folder / MODEL_CARD.name))
+        return cls(model, pre, kind, threads=threads, score_names=scores, identity=identity)
 
     def warmup(self, n: int = 3) -> None:
         x = np.zeros((self.preprocessor.height, self.preprocessor.width, 3), dtype=np.uint8)
@@ -109,9 +139,20 @@ class Predictor:
             self.predict([x])
 
     def infer_tensor(self, x: NDArray[np.float32]) -> NDArray[np.float32]:
-        """The raw model on a standardized batch ``(n, 3, H, W)``; normalized ``(n, 2)`` outputs."""
+        """The raw model on a standardized batch ``(n, 3, H, W)``: ``(n, 2 + len(score_names))`` outputs, the
+        normalized regression first."""
         with self._lock, torch.inference_mode():
-            return self.model(torch.from_numpy(x)).numpy()
+            y = self.model(torch.from_numpy(x)).numpy()
+        if self.clip:
+            np.clip(y[:, :2], LABEL_BOX[0], LABEL_BOX[1], out=y[:, :2])
+        return y
+
+    def outputs(self, x: NDArray[np.float32], *,
+                batch_size: int = 64) -> tuple[NDArray[np.float64], dict[str, NDArray[np.float64]]]:
+        """A standardized batch in chunks: the normalized answers ``(n, 2)`` and each score ``(n,)``."""
+        parts = [self.infer_tensor(x[i:i + batch_size]) for i in range(0, x.shape[0], batch_size)]
+        y = np.concatenate(parts).astype(np.float64) if parts else np.zeros((0, 2 + len(self.score_names)))
+        return y[:, :2], {name: y[:, 2 + k] for k, name in enumerate(self.score_names)}
 
     def predict(self, images: Sequence[ImageInput]) -> list[Prediction]:
         """Predict a batch; raises :class:`perception.errors.InputError` on an unusable image."""
@@ -124,6 +165,8 @@ class Predictor:
         t2 = time.perf_counter()
         d = (y[:, 0] * D_NORM).astype(float).tolist()
         th = (y[:, 1] * THETA_NORM).astype(float).tolist()
+        names = self.score_names
+        scores = [{n: float(row[2 + k]) for k, n in enumerate(names)} for row in y] if names else [{}] * len(d)
         t3 = time.perf_counter()
         timings = StageTimings(1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), len(images))
-        return [Prediction(self.kind, di, ti, timings) for di, ti in zip(d, th, strict=True)]
+        return [Prediction(self.kind, di, ti, timings, sc) for di, ti, sc in zip(d, th, scores, strict=True)]

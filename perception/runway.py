@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "CONDITIONS",
+    "LABEL_BOX",
     "Camera",
     "Poses",
     "RunwayRenderer",
@@ -60,6 +61,10 @@ CLOUD_TYPE = {"morning": 0, "afternoon": 0, "overcast": 4, "night": 0}
 D_NORM = 10.0  # meters
 THETA_NORM = 30.0  # degrees
 RUNWAY_LENGTH = 2982.0  # meters, the TaxiNet runway (normalizes the downtrack position)
+D_MAX = 10.0  # meters: the largest cross-track error a pose is generated with
+THETA_MAX = 25.0  # degrees: the largest heading error
+#: The box the normalized labels ``(d / 10, theta / 30)`` live in; served answers are clipped to it.
+LABEL_BOX = (np.array([-D_MAX / D_NORM, -THETA_MAX / THETA_NORM]), np.array([D_MAX / D_NORM, THETA_MAX / THETA_NORM]))
 
 
 @dataclass(frozen=True)
@@ -230,8 +235,8 @@ class RunwayRenderer:
         n: int,
         *,
         s_range: tuple[float, float] = (0.0, RUNWAY_LENGTH - 600.0),
-        d_max: float = 10.0,
-        theta_max: float = 25.0,
+        d_max: float = D_MAX,
+        theta_max: float = THETA_MAX,
         conditions: tuple[Condition, ...] = CONDITIONS,
         occluder_share: float = 0.5,
     ) -> Poses:
@@ -257,8 +262,8 @@ class RunwayRenderer:
         s0: float = 100.0,
         condition: Condition = "afternoon",
         occluder: bool = True,
-        d_max: float = 10.0,
-        theta_max: float = 25.0,
+        d_max: float = D_MAX,
+        theta_max: float = THETA_MAX,
     ) -> tuple[Poses, NDArray[np.float64]]:
         """A taxiing run: ``n`` frames at ``fps`` with smoothly varying ``d``, ``theta`` and ``s``.
 

@@ -1,4 +1,4 @@
-"""``edgecloud-train``: train the slow model (ResNet-18, fp32) on generated runway images.
+"""Training the slow model (ResNet-18, fp32) on generated runway images: the first stage of ``edgecloud-train``.
 
 The run is resumable: a checkpoint (model, optimizer, schedule, step, config) is written every
 ``--checkpoint-every`` steps and at the end of every epoch, and ``--resume`` continues from it with the same
@@ -10,12 +10,10 @@ At the end the fp32 state dict is saved with a model card (seed, data size, epoc
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 import time
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -28,7 +26,7 @@ from perception.dataset import iter_generate
 from perception.models import build_slow, predict_numpy
 from perception.preprocess import Preprocessor
 
-__all__ = ["TrainConfig", "main", "train"]
+__all__ = ["TrainConfig", "train"]
 
 
 @dataclass(frozen=True)
@@ -71,8 +69,10 @@ def _render(split: str, n: int, seed: int, pre: Preprocessor, label: str, quiet:
 def _bar(*, total: int, desc: str, unit: str, quiet: bool) -> Any:
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=True if quiet else None,
-                dynamic_ncols=True)
+    # a log file (not a terminal) gets a line every 30 s instead of a redrawn bar
+    tty = sys.stderr.isatty()
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=quiet, dynamic_ncols=tty,
+                mininterval=0.1 if tty else 30.0, ascii=not tty)
 
 
 def _schedule(step: int, total: int, warmup: int) -> float:
@@ -151,7 +151,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
             step += 1
             running.append(loss.item())
             bar.update(1)
-            bar.set_postfix(epoch=epoch + 1, loss=f"{np.mean(running[-50:]):.4f}")
+            bar.set_postfix(epoch=epoch + 1, loss=f"{np.mean(running[-50:]):.4f}", refresh=False)
             if step % cfg.checkpoint_every == 0 or step == stop_at:
                 save_checkpoint()
             if step == stop_at and step % steps_per_epoch:
@@ -185,52 +185,3 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
     }
     (out / "training.json").write_text(json.dumps(record, indent=2) + "\n")
     return record
-
-
-def build_parser() -> argparse.ArgumentParser:
-    d = TrainConfig()
-    p = argparse.ArgumentParser(prog="edgecloud-train", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", default=d.out, help="folder for checkpoints, weights and training.json")
-    p.add_argument("--n-train", type=int, default=d.n_train, help="training images (train split)")
-    p.add_argument("--n-val", type=int, default=d.n_val, help="validation images (calibration split)")
-    p.add_argument("--n-test", type=int, default=d.n_test, help="test images for the final MSE")
-    p.add_argument("--epochs", type=int, default=d.epochs, help="passes over the training images")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="images per step")
-    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (AdamW, cosine schedule)")
-    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay")
-    p.add_argument("--warmup-steps", type=int, default=d.warmup_steps, help="linear warm-up steps")
-    p.add_argument("--height", type=int, default=d.height, help="model input height")
-    p.add_argument("--width", type=int, default=d.width, help="model input width")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of data, initialization and order")
-    p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="steps between checkpoints")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (resume later)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        cfg = TrainConfig(out=args.out, n_train=args.n_train, n_val=args.n_val, n_test=args.n_test,
-                          epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                          weight_decay=args.weight_decay, warmup_steps=args.warmup_steps, height=args.height,
-                          width=args.width, seed=args.seed, threads=args.threads,
-                          checkpoint_every=args.checkpoint_every)
-        if args.max_steps is not None and args.max_steps < 1:
-            raise ValueError("--max-steps must be >= 1")
-        record = train(cfg, resume=args.resume, quiet=args.quiet, max_steps=args.max_steps)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"edgecloud-train: error: {exc}", file=sys.stderr)
-        return 2
-    if record is None:
-        return 0
-    print(f"test MSE (normalized): {record['test_mse_normalized']:.5f} "
-          f"(predicting the mean: {record['trivial_test_mse_normalized']:.5f}); weights in {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -313,7 +313,7 @@ def run(cfg: LinRegConfig, *, progress: Callable[[Iterable[int]], Iterable[int]]
     }
     ticks = np.unique(np.linspace(1, cfg.steps, cfg.checkpoints).astype(int)) - 1
     per_trial: dict[str, list[tuple[float, float, float, float]]] = {}
-    per_step_spread: dict[str, list[tuple[float, float]]] = {}
+    per_step_spread: dict[str, list[tuple[float, ...]]] = {}
     curves: dict[str, list[Array]] = {}
     trials = range(cfg.trials)
     for t in progress(trials) if progress else trials:
@@ -326,14 +326,18 @@ def run(cfg: LinRegConfig, *, progress: Callable[[Iterable[int]], Iterable[int]]
             # Keep per-trial figures, not per-step arrays (100 trials x 1e5 steps x 8 policies is too much).
             per_trial.setdefault(policy.name, []).append(
                 (float(r.reward.sum()), float(r.loss.mean()), float(r.cost.mean()), float(r.actions.mean())))
-            per_step_spread.setdefault(policy.name, []).append((float(r.loss.std()), float(r.cost.std())))
+            per_step_spread.setdefault(policy.name, []).append(
+                (float(r.loss.std()), float(r.cost.std()), *(float(q) for q in np.quantile(r.loss, [0.25, 0.75])),
+                 *(float(q) for q in np.quantile(r.cost, [0.25, 0.75]))))
             curves.setdefault(policy.name, []).append(r.cumulative_reward[ticks])
     summaries = {}
     for name, rows in per_trial.items():
         summaries[name] = Summary.from_trials(name, cfg.steps, *zip(*rows, strict=True)).to_dict()
         # Spread across the steps of a stream (the paper's Figure 3), averaged over trials.
-        loss_sd, cost_sd = np.mean(per_step_spread[name], axis=0)
-        summaries[name].update(step_loss_std=float(loss_sd), step_cost_std=float(cost_sd))
+        loss_sd, cost_sd, l25, l75, c25, c75 = np.mean(per_step_spread[name], axis=0)
+        summaries[name].update(step_loss_std=float(loss_sd), step_cost_std=float(cost_sd),
+                               step_loss_p25=float(l25), step_loss_p75=float(l75),
+                               step_cost_p25=float(c25), step_cost_p75=float(c75))
     totals = {name: s["total_reward_mean"] for name, s in summaries.items()}
     heads = {
         name: headline(totals, name, slow_share=summaries[name]["slow_share"]).to_dict()

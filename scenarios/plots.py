@@ -10,7 +10,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["plot_cost_vs_loss", "plot_cumulative_reward", "save_figure"]
+__all__ = ["plot_cost_vs_loss", "plot_cumulative_reward", "plot_sweep_cost_vs_loss", "save_figure"]
 
 # One colour per benchmark, the same in every figure; selectors and budget variants cycle through the rest.
 _FIXED = {"fast": "tab:blue", "slow": "tab:red", "random": "tab:gray", "oracle": "black"}
@@ -80,19 +80,60 @@ def plot_cost_vs_loss(
     cost_unit: str = "s",
     loss_key: str = "mean_loss",
     cost_key: str = "mean_cost",
-    loss_spread_key: str = "step_loss_std",
-    cost_spread_key: str = "step_cost_std",
 ) -> Path:
-    """Figure 3: mean cost per step against mean loss per step, with error bars of one std."""
+    """Figure 3 for fixed operating points: mean cost per step against mean loss per step, one marker per
+    policy, with bars from the 25th to the 75th percentile of the per-step loss (and cost) where the summary
+    has them (``step_loss_p25``/``p75``, ``step_cost_p25``/``p75``): quantiles, so a bar never claims a
+    negative loss."""
     plt = _pyplot()
     colours = _colours(list(summaries))
     fig, ax = plt.subplots(figsize=(6.5, 4.5), dpi=120)
     for name, s in summaries.items():
-        ax.errorbar(s[cost_key], s[loss_key], xerr=s.get(cost_spread_key, 0.0), yerr=s.get(loss_spread_key, 0.0),
-                    fmt="o", color=colours[name], ecolor=colours[name], alpha=0.9, capsize=3, label=name)
+        x, y = s[cost_key], s[loss_key]
+        c = colours[name]
+        if "step_loss_p25" in s and "step_loss_p75" in s:
+            ax.vlines(x, s["step_loss_p25"], s["step_loss_p75"], color=c, alpha=0.6, lw=2)
+        if "step_cost_p25" in s and "step_cost_p75" in s:
+            ax.hlines(y, s["step_cost_p25"], s["step_cost_p75"], color=c, alpha=0.6, lw=2)
+        ax.plot([x], [y], "o", color=c, label=name)
     ax.set_xlabel(f"mean cost per step ({cost_unit})")
     ax.set_ylabel("mean loss per step")
+    ax.set_ylim(bottom=0)
     ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, title="bars: 25-75% of the per-step values", title_fontsize=7)
+    return save_figure(fig, path)
+
+
+def plot_sweep_cost_vs_loss(sweep: Mapping[str, Any], path: str | Path, *, title: str, cost_unit: str = "s") -> Path:
+    """Figure 3 over a lambda sweep: every policy's (mean cost, mean loss) at every lambda, as curves.
+
+    Fast and Slow do not depend on lambda (two points); Random routing at every probability is the straight
+    line between them; the selector and the oracle trace curves as lambda moves, with bars for the 5-95%
+    bootstrap interval of the mean loss where the sweep has them (``loss_ci``)."""
+    plt = _pyplot()
+    rows = sweep["points"]
+    names = [k for k in rows[0]["policies"] if k not in ("fast", "slow", "random")]
+    colours = _colours(["fast", "slow", "random", *names])
+    fig, ax = plt.subplots(figsize=(7.0, 4.8), dpi=120)
+    f, sl = rows[0]["policies"]["fast"], rows[0]["policies"]["slow"]
+    ax.plot([f["mean_cost"], sl["mean_cost"]], [f["mean_loss"], sl["mean_loss"]], "--", color=colours["random"],
+            lw=1.2, label="random (every p)")
+    ax.plot([f["mean_cost"]], [f["mean_loss"]], "s", color=colours["fast"], ms=8, label="fast")
+    ax.plot([sl["mean_cost"]], [sl["mean_loss"]], "s", color=colours["slow"], ms=8, label="slow")
+    for k in names:
+        xs = [r["policies"][k]["mean_cost"] for r in rows]
+        ys = [r["policies"][k]["mean_loss"] for r in rows]
+        style = "--" if k == "oracle" else "-"
+        ax.plot(xs, ys, style + "o", color=colours[k], ms=3, lw=1.4, label=k)
+        for r, x in zip(rows, xs, strict=True):
+            ci = r["policies"][k].get("loss_ci")
+            if ci is not None:
+                ax.vlines(x, ci[0], ci[1], color=colours[k], alpha=0.5, lw=1)
+    ax.set_xlabel(f"mean cost per step ({cost_unit})")
+    ax.set_ylabel("mean loss per step")
+    ax.set_ylim(bottom=0)
+    ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return save_figure(fig, path)

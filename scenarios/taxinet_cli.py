@@ -1,9 +1,10 @@
-"""``edgecloud-taxinet``: the paper's DNN scenario offline, with the shipped int8 and fp32 ResNet-18.
+"""``edgecloud-taxinet``: the paper's DNN scenario offline, with the shipped fast tier and slow model.
 
-Renders the test split, runs both models on it, measures their latencies on this machine, and scores
-Fast, Slow, Random, the selectors and Oracle by Eq. 1 against ground truth, with measured costs and with
-the paper's (``c_fast = 0``, ``c_slow = 0.017``). Prints our figures beside the paper's, writes JSON and
-Figures 2 and 3.
+Renders the test split, runs both tiers on it, measures their latencies on this machine, and scores Fast,
+Slow, Random, the selectors and Oracle by Eq. 1 in both accountings (Lemma 1: against the slow output;
+Theorem 1: against ground truth), with measured costs and with the paper's (``c_fast = 0``,
+``c_slow = 0.017``); then sweeps lambda. Prints our figures beside the paper's, writes JSON and Figures 2
+and 3.
 """
 
 from __future__ import annotations
@@ -17,17 +18,18 @@ from typing import Any
 import numpy as np
 
 from scenarios.report import format_headlines, format_policy_table, write_json
-from scenarios.taxinet import PAPER, TaxiNetResult, evaluate_offline, lambda_sweep
+from scenarios.taxinet import ACCOUNTINGS, PAPER, TaxiNetResult, evaluate_offline, lambda_sweep, sweep_checks
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-taxinet", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--n", type=int, default=PAPER["test_images"], help="test-split images (the paper used 18,372)")
-    p.add_argument("--n-calibration", type=int, default=4000,
-                   help="calibration-split images for the Theorem 1 table")
     p.add_argument("--seed", type=int, default=0, help="dataset seed")
-    p.add_argument("--beta", type=float, default=3e-4, help="weight on cost (alpha = 1)")
+    p.add_argument("--beta", type=float, default=3e-4, help="weight on cost (alpha = 1) for the policy tables")
+    p.add_argument("--lam-min", type=float, default=1e-3, help="smallest lambda of the sweep")
+    p.add_argument("--lam-max", type=float, default=3.0, help="largest lambda of the sweep")
+    p.add_argument("--lam-points", type=int, default=36, help="lambdas in the sweep (log-spaced)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--repeats", type=int, default=50, help="latency measurement repeats")
     p.add_argument("--assets", help="folder of the shipped models and calibration")
@@ -45,60 +47,101 @@ def _paper_line(res: TaxiNetResult) -> str:
             f"slow calls | paper: +22.22%, 10.18% from the oracle, 68.6% slow calls")
 
 
+def _format_sweep(sweep: dict[str, Any]) -> str:
+    lines = [f"{'lambda':>9} {'fast':>9} {'slow':>9} {'random':>9} {'selector':>9} {'oracle':>9}  "
+             f"{'sel. share':>10} {'orc. share':>10}  {'vs best fixed':>14} {'(std)':>8} {'to oracle':>9}"]
+    for r in sweep["points"]:
+        p = r["policies"]
+        v = r["vs_best_fixed"]["selector:empirical"]
+        lines.append(f"{r['lam']:>9.2e} " + " ".join(f"{p[k]['total_reward']:>9.3f}" for k in
+                                                     ("fast", "slow", "random", "selector:empirical", "oracle"))
+                     + f"  {100 * p['selector:empirical']['slow_share']:>9.1f}% "
+                       f"{100 * p['oracle']['slow_share']:>9.1f}%  {100 * v['improvement']:>+13.2f}% "
+                       f"{v['difference_std']:>8.3f} {100 * v['gap_to_oracle']:>8.2f}%")
+    return "\n".join(lines)
+
+
+def _format_checks(c: dict[str, Any]) -> str:
+    lines = [f"APGR over the sweep: selector {c['apgr']:.3f}, oracle {c['apgr_oracle']:.3f} (random routing: 0.500)",
+             f"worst lambda against the best fixed policy: {c['worst_lam']:.2e}, difference "
+             f"{c['worst_difference']:+.4f} ({c['worst_difference_in_std']:+.1f} bootstrap std; "
+             f"{'worse beyond noise' if c['worse_beyond_noise'] else 'not worse beyond noise'})"]
+    for r in c["at_oracle_band"]:
+        lines.append(f"at lambda {r['lam']:.2e} (oracle offloads {100 * r['oracle_slow_share']:.1f}%): selector "
+                     f"{100 * r['improvement']:+.2f}% over {r['best_fixed']}, {100 * r['gap_to_oracle']:.2f}% from "
+                     f"the oracle, {100 * r['selector_slow_share']:.1f}% slow calls")
+    if not c["at_oracle_band"]:
+        lines.append(f"no lambda of the sweep has the oracle offloading {100 * c['oracle_band'][0]:.0f}-"
+                     f"{100 * c['oracle_band'][1]:.0f}%: widen or refine the sweep")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.n < 10 or args.n_calibration < 100:
-        print("edgecloud-taxinet: error: --n must be >= 10 and --n-calibration >= 100", file=sys.stderr)
+    if args.n < 10 or not (0 < args.lam_min < args.lam_max) or args.lam_points < 2:
+        print("edgecloud-taxinet: error: --n must be >= 10, 0 < --lam-min < --lam-max and --lam-points >= 2",
+              file=sys.stderr)
         return 2
     try:
         from perception.cli import _assets, bench_models
         from perception.errors import PerceptionError
-        from perception.selector_calibration import paired_outputs
+        from perception.predictor import Predictor
+        from perception.selector_calibration import CALIBRATION_IMAGES, paired_outputs
         from selector import Calibration, Costs, RewardWeights
         from selector.errors import SelectorError
 
         assets = _assets(args.assets)
         cal = Calibration.load(assets / "selector_calibration.json")
-        print(f"rendering and running both models on {args.n} test images ...", file=sys.stderr)
-        pairs = paired_outputs(assets, "test", args.n, args.seed, args.threads)
-        cal_pairs = paired_outputs(assets, "calibration", args.n_calibration, args.seed, args.threads)
+        fast = Predictor.load("fast", assets=assets, threads=args.threads)
+        slow = Predictor.load("slow", assets=assets, threads=args.threads)
+        if cal.table is not None:
+            cal.table.check_source(fast.identity)
+        print(f"rendering and running both tiers on {args.n} test images ...", file=sys.stderr)
+        pairs = paired_outputs(fast, slow, "test", 0, args.n, seed=args.seed)
+        split, start, n_cal = CALIBRATION_IMAGES
+        cal_pairs = paired_outputs(fast, slow, split, start, n_cal, seed=args.seed)
         bench = bench_models(assets, args.threads, args.repeats)
     except (PerceptionError, SelectorError, OSError) as exc:
         print(f"edgecloud-taxinet: error: {exc}", file=sys.stderr)
         return 2
-    f32, i8 = bench["models"]["fp32"], bench["models"]["int8"]
-    settings = {
-        "measured": Costs(c_fast=i8["batch1_latency_ms_p50"] / 1e3, c_slow=f32["batch1_latency_ms_p50"] / 1e3),
-        "paper": Costs(c_fast=0.0, c_slow=0.017),
-    }
+    f_ms, s_ms = bench["models"]["fast"]["batch1_latency_ms_p50"], bench["models"]["slow"]["batch1_latency_ms_p50"]
+    settings = {"measured": Costs(c_fast=f_ms / 1e3, c_slow=s_ms / 1e3), "paper": Costs(c_fast=0.0, c_slow=0.017)}
     weights = RewardWeights(alpha=1.0, beta=args.beta)
     report: dict[str, Any] = {"bench": bench, "n_test": args.n, "calibration": cal.to_dict()}
-    print(f"int8 batch-1 {i8['batch1_latency_ms_p50']:.2f} ms, fp32 {f32['batch1_latency_ms_p50']:.2f} ms "
-          f"(int8 {100 * bench['int8_faster_by']:.1f}% faster; paper 47.21%)")
+    print(f"fast tier batch-1 {f_ms:.2f} ms, slow {s_ms:.2f} ms (fast {100 * bench['fast_faster_by']:.1f}% faster; "
+          f"paper 47.21%)")
     for name, costs in settings.items():
-        res = evaluate_offline(pairs, cal, costs, setting=name, weights=weights, cal_pairs=cal_pairs)
-        print(f"\n== TaxiNet-style DNN scenario, {name} costs: c_fast = {costs.c_fast:.4g} s, "
-              f"c_slow = {costs.c_slow:.4g} s, alpha = 1, beta = {args.beta:g}; {args.n} test images ==")
-        print(format_policy_table(res.summaries))
-        print(format_headlines(res.headlines))
-        print(_paper_line(res))
-        report[name] = res.to_dict()
-        write_json(res.to_dict() | {"cumulative_reward": {"steps": res.steps, **res.curves}},
-                   args.out / f"taxinet_{name}.json")
-        if not args.no_plots:
-            from scenarios.plots import plot_cost_vs_loss, plot_cumulative_reward
+        for acc, (_, means) in ACCOUNTINGS.items():
+            res = evaluate_offline(pairs, cal, costs, setting=name, accounting=acc, weights=weights,  # type: ignore[arg-type]
+                                   cal_pairs=cal_pairs)
+            print(f"\n== {means} | {name} costs: c_fast = {costs.c_fast:.4g} s, c_slow = {costs.c_slow:.4g} s, "
+                  f"alpha = 1, beta = {args.beta:g}; {args.n} test images ==")
+            print(format_policy_table(res.summaries))
+            print(format_headlines(res.headlines))
+            print(_paper_line(res))
+            report[f"{name}_{acc}"] = res.to_dict()
+            write_json(res.to_dict() | {"cumulative_reward": {"steps": res.steps, **res.curves}},
+                       args.out / f"taxinet_{name}_{acc}.json")
+            if not args.no_plots:
+                from scenarios.plots import plot_cumulative_reward
 
-            title = f"TaxiNet-style DNN ({name} costs), {args.n} test images"
-            plot_cumulative_reward(res.steps, res.curves, args.out / f"fig2_cumulative_reward_{name}.png", title=title)
-            plot_cost_vs_loss(res.summaries, args.out / f"fig3_cost_vs_loss_{name}.png", title=title)
-    sweep = lambda_sweep(pairs, cal, settings["paper"], np.logspace(-6, 0, 13))
-    report["lambda_sweep_paper_costs"] = sweep
-    print("\nlambda sweep (paper costs; the loss is against ground truth):")
-    print(f"{'lambda':>9} {'selector slow share':>20} {'selector loss':>14} {'oracle slow share':>18} "
-          f"{'oracle loss':>12}")
-    for r in sweep:
-        print(f"{r['lam']:>9.1e} {100 * r['selector_slow_share']:>19.1f}% {r['selector_mean_loss']:>14.6f} "
-              f"{100 * r['oracle_slow_share']:>17.1f}% {r['oracle_mean_loss']:>12.6f}")
+                plot_cumulative_reward(res.steps, res.curves, args.out / f"fig2_cumulative_reward_{name}_{acc}.png",
+                                       title=f"TaxiNet-style DNN ({name} costs, {acc}), {args.n} test images")
+    lams = np.logspace(np.log10(args.lam_min), np.log10(args.lam_max), args.lam_points)
+    report["lambda_sweep"] = {}
+    for acc, (_, means) in ACCOUNTINGS.items():
+        sweep = lambda_sweep(pairs, cal, settings["paper"], lams, accounting=acc, cal_pairs=cal_pairs)  # type: ignore[arg-type]
+        checks = sweep_checks(sweep)
+        report["lambda_sweep"][acc] = sweep | {"checks": checks}
+        print(f"\n== lambda sweep, paper costs | {means} ==")
+        print("total reward over the test images:")
+        print(_format_sweep(sweep))
+        print(_format_checks(checks))
+        if not args.no_plots:
+            from scenarios.plots import plot_sweep_cost_vs_loss
+
+            plot_sweep_cost_vs_loss(sweep, args.out / f"fig3_cost_vs_loss_{acc}.png",
+                                    title=f"TaxiNet-style DNN, paper costs, lambda sweep ({acc})")
     write_json(report, args.out / "taxinet_summary.json")
     print(f"\nwrote {args.out}/taxinet_summary.json" + ("" if args.no_plots else " and the figures"))
     return 0

@@ -57,18 +57,20 @@ def robot_from_key(key: str) -> str:
 @dataclass(frozen=True)
 class FrameHeader:
     """The attachment of a frame: its id and capture time, and optional per-frame overrides of the edge's
-    policy, estimator and lambda (as the HTTP endpoint's query parameters; validated by the edge)."""
+    policy, estimator, lambda and target slow-call share (as the HTTP endpoint's query parameters; validated
+    by the edge)."""
 
     frame_id: int
     capture_ts: float
     policy: str | None = None
     estimator: str | None = None
     lam: float | None = None
+    target_share: float | None = None
 
     def encode(self) -> bytes:
         obj: dict[str, object] = {"frame_id": self.frame_id, "capture_ts": self.capture_ts}
-        obj.update({k: v for k, v in (("policy", self.policy), ("estimator", self.estimator), ("lam", self.lam))
-                    if v is not None})
+        obj.update({k: v for k, v in (("policy", self.policy), ("estimator", self.estimator), ("lam", self.lam),
+                                      ("target_share", self.target_share)) if v is not None})
         return json.dumps(obj).encode()
 
     @classmethod
@@ -78,12 +80,12 @@ class FrameHeader:
             return None
         try:
             obj = json.loads(data)
-            lam = obj.get("lam")
+            lam, share = obj.get("lam"), obj.get("target_share")
             policy, estimator = obj.get("policy"), obj.get("estimator")
             if not all(v is None or isinstance(v, str) for v in (policy, estimator)):
                 return None
             return cls(int(obj["frame_id"]), float(obj["capture_ts"]), policy, estimator,
-                       None if lam is None else float(lam))
+                       None if lam is None else float(lam), None if share is None else float(share))
         except (ValueError, KeyError, TypeError, AttributeError):
             return None
 

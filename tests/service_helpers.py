@@ -37,6 +37,32 @@ def predictor(kind: str = "slow", seed: int = 0) -> Predictor:
     return Predictor(build_slow(), Preprocessor(), kind)  # type: ignore[arg-type]
 
 
+FAST_TIER_ID = "fast_tier_int8.pt@sha256:test0000test0000"
+
+
+def fast_tier_predictor(seed: int = 1) -> Predictor:
+    """A real int8 fast tier (random weights, observers set on random inputs) that emits the gap score."""
+    import torch
+
+    from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
+
+    torch.manual_seed(seed)
+    m = prepare_qat(FastTierNet(hidden=16, views=2)).eval()
+    with torch.no_grad():
+        m(torch.randn(8, 3, 36, 64))
+    return Predictor(convert_fast_tier(m), Preprocessor(36, 64), "fast", score_names=("gap_head",),
+                     identity=FAST_TIER_ID)
+
+
+def scored_calibration(source: str = FAST_TIER_ID) -> Calibration:
+    """A table keyed on the gap score: the larger the score, the larger the gap."""
+    rng = np.random.default_rng(0)
+    ys = rng.uniform(-0.5, 0.5, (600, 2))
+    s = rng.uniform(-3, 3, 600)
+    yf = ys + rng.normal(size=(600, 2)) * 0.01 * np.exp(s / 2)[:, None]
+    return calibrate(yf, ys, delta=0.05, M=6.78, feature="score:gap_head", scores={"gap_head": s}, source=source)
+
+
 def calibration(gap_scale: float = 0.01) -> Calibration:
     rng = np.random.default_rng(0)
     ys = rng.uniform(-0.5, 0.5, (500, 2))
@@ -56,8 +82,10 @@ def cloud_app(**settings: Any) -> Any:
     return create_cloud(CloudSettings(token=TOKEN, **settings), predictor=predictor("slow"))
 
 
-def edge_app(cloud_transport: httpx.AsyncBaseTransport, **settings: Any) -> Any:
+def edge_app(cloud_transport: httpx.AsyncBaseTransport, *, fast: Any = None, cal: Calibration | None = None,
+             **settings: Any) -> Any:
     s = EdgeSettings(cloud_token=TOKEN, **settings)
     client = CloudClient("http://cloud", TOKEN, connect_timeout=s.connect_timeout_s, read_timeout=s.read_timeout_s,
                          transport=cloud_transport)
-    return create_edge(s, fast=predictor("fast", seed=1), cloud_client=client, calibration=calibration())
+    return create_edge(s, fast=fast or predictor("fast", seed=1), cloud_client=client,
+                       calibration=cal or calibration())

@@ -6,7 +6,16 @@ import math
 import httpx
 import pytest
 
-from tests.service_helpers import cloud_app, edge_app, png, running
+from selector import CalibrationError
+from tests.service_helpers import (
+    calibration,
+    cloud_app,
+    edge_app,
+    fast_tier_predictor,
+    png,
+    running,
+    scored_calibration,
+)
 
 pytestmark = pytest.mark.anyio
 PNG = {"content-type": "image/png"}
@@ -132,9 +141,45 @@ async def test_circuit_opens_after_repeated_failures_and_stops_calling():
             assert (await c.get("/readyz")).json()["cloud"] == "open"
 
 
+async def test_the_selector_reads_the_fast_tiers_gap_score_and_says_so():
+    cloud = cloud_app()
+    cal = scored_calibration()
+    async with running(cloud):
+        async with running(edge_app(httpx.ASGITransport(app=cloud), fast=fast_tier_predictor(), cal=cal)) as c:
+            await c.post("/v1/infer?policy=slow", content=png(), headers=PNG)
+            j = (await c.post("/v1/infer?lam=1e-3", content=png(), headers=PNG)).json()
+            d, s = j["decision"], j["fast"]["scores"]["gap_head"]
+            assert d["score"] == "score:gap_head" and d["score_value"] == pytest.approx(s)
+            assert d["loss_gap"] == pytest.approx(cal.table.estimate([0, 0], scores={"gap_head": s}))
+            assert f"from score:gap_head = {s:.4g}" in d["reason"]
+            assert (await c.get("/readyz")).json()["model"] == "fast_tier_int8.pt@sha256:test0000test0000"
+            # a target share instead of lambda: all or nothing at the ends, and recorded
+            for share, model in ((1.0, "slow"), (0.0, "fast")):
+                j = (await c.post(f"/v1/infer?target_share={share}", content=png(), headers=PNG)).json()
+                assert j["model"] == model and j["decision"]["target_share"] == share
+                assert j["decision"]["score_threshold"] == pytest.approx(cal.table.feature_at_share(share))
+            assert (await c.post("/v1/infer?target_share=1.5", content=png(), headers=PNG)).status_code == 422
+
+
+@pytest.mark.parametrize("fast, cal, match", [
+    (None, "scored", "does not emit"),  # a table keyed on a score this fast model lacks
+    ("tier", "other", "recalibrate"),  # a table fitted on another model's scores
+])
+async def test_the_edge_refuses_a_calibration_that_does_not_fit_its_fast_tier(fast, cal, match):
+    c = scored_calibration() if cal == "scored" else scored_calibration(source="another-model@sha256:1")
+    app = edge_app(httpx.MockTransport(lambda r: httpx.Response(503)), fast=fast_tier_predictor() if fast else None,
+                   cal=c)
+    with pytest.raises(CalibrationError, match=match):
+        async with running(app):
+            pass
+    # and the same edge starts with a calibration that fits
+    async with running(edge_app(httpx.MockTransport(lambda r: httpx.Response(503)), cal=calibration())):
+        pass
+
+
 @pytest.mark.parametrize("query, field", [("policy=bogus", "policy"), ("estimator=nope", "estimator"),
                                           ("lam=0", "lam"), ("lam=-1", "lam"), ("lam=abc", "lam"),
-                                          ("lam=inf", "lam")])
+                                          ("lam=inf", "lam"), ("target_share=-0.1", "target_share")])
 async def test_bad_overrides_get_a_422_with_a_json_body(query, field):
     cloud = cloud_app()
     async with running(cloud):

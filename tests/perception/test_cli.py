@@ -1,6 +1,9 @@
 from __future__ import annotations
 
+import json
+
 import numpy as np
+import pytest
 
 from perception.cli import main
 from perception.dataset import read_folder
@@ -25,3 +28,21 @@ def test_errors_exit_2_with_a_message(tmp_path, capsys):
     assert "leaves the runway" in capsys.readouterr().err
     assert main(["evaluate", "--assets", str(tmp_path / "empty")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+@pytest.mark.model
+@pytest.mark.parametrize("fast", ["shipped", "ptq"])
+def test_gap_analysis_prints_and_writes_every_score_in_both_accountings(tmp_path, capsys, fast):
+    out = tmp_path / "gap.json"
+    assert main(["gap-analysis", "--fast", fast, "--n", "96", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    res = json.loads(out.read_text())
+    assert set(res["accountings"]) == {"lemma1", "theorem1"}
+    scores = set(res["accountings"]["lemma1"]["scores"])
+    assert {"mirror", "sq_norm", "abs_d", "abs_theta", "darkness"} <= scores
+    assert ("gap_head" in scores) == (fast == "shipped")
+    for acc in res["accountings"].values():
+        assert acc["ideal"]["headroom_recovered"] == 1.0 and 0.5 < acc["ideal"]["apgr"] <= 1.0
+        assert len(acc["quantiles"]) == len(res["quantile_levels"])
+    assert set(res["per_condition"]) <= {"morning", "afternoon", "overcast", "night"}
+    assert "Lemma 1" in printed and "Theorem 1" in printed and "Spearman" in printed and "headroom" in printed

@@ -1,36 +1,26 @@
-"""The shipped models: they load safely, beat a trivial predictor by far, and the int8 twin stays close."""
+"""The shipped models: they load safely, are made as the card says, beat a trivial predictor, and the fast
+tier's score ranks its own gap; the selector's calibration images touch nothing else."""
 
 from __future__ import annotations
 
 import io
 import json
-import warnings
 
 import numpy as np
 import pytest
 import torch
 from PIL import Image
 
-from perception.cli import _calibration_inputs
 from perception.dataset import generate
-from perception.models import (
-    FAST_WEIGHTS,
-    MODEL_CARD,
-    SLOW_WEIGHTS,
-    ModelCard,
-    build_fast,
-    build_slow,
-    load_fast,
-    load_slow,
-    predict_numpy,
-)
+from perception.models import ASSETS, MODEL_CARD, ModelCard, build_slow
 from perception.predictor import Predictor
-from perception.preprocess import Preprocessor
-from selector import Calibration
+from perception.selector_calibration import CALIBRATION_IMAGES, paired_outputs
+from selector import Calibration, make_policy
+from selector.ranking import spearman
 
 pytestmark = pytest.mark.model
 
-N_TEST = 192
+N_TEST = 256
 
 
 @pytest.fixture(scope="module")
@@ -39,91 +29,125 @@ def card() -> ModelCard:
 
 
 @pytest.fixture(scope="module")
-def pre(card) -> Preprocessor:
-    return Preprocessor.from_dict(card.data["preprocess"])
+def tiers() -> tuple[Predictor, Predictor]:
+    return Predictor.load("fast"), Predictor.load("slow")
 
 
 @pytest.fixture(scope="module")
-def test_set(pre):
-    images, poses = generate("test", N_TEST)
-    return images, pre.batch(images), poses.targets
-
-
-@pytest.fixture(scope="module")
-def outputs(test_set):
-    _, x, _ = test_set
-    return predict_numpy(load_slow(), x), predict_numpy(load_fast(), x)
+def pairs(tiers):
+    fast, slow = tiers
+    return paired_outputs(fast, slow, "test", 0, N_TEST)
 
 
 def _mse(a, b):
     return float(np.mean(np.square(a - b).sum(axis=1)))
 
 
-def test_shipped_weights_are_a_small_state_dict_loaded_safely():
-    assert SLOW_WEIGHTS.stat().st_size < 50e6 and FAST_WEIGHTS.stat().st_size < 20e6
-    state = torch.load(SLOW_WEIGHTS, map_location="cpu", weights_only=True)
+def test_shipped_weights_are_small_state_dicts_loaded_safely(card):
+    slow_w, fast_w = (ASSETS / card.model(k)["weights"] for k in ("slow", "fast"))
+    assert slow_w.stat().st_size < 50e6 and fast_w.stat().st_size < 20e6
+    state = torch.load(slow_w, map_location="cpu", weights_only=True)
     assert isinstance(state, dict) and state["fc.weight"].shape == (2, 512)
     build_slow().load_state_dict(state)
+    assert not [p for p in ASSETS.glob("*.pt") if p not in (slow_w, fast_w)]  # no stale weights ship
 
 
-def test_model_card_records_how_the_weights_were_made(card, pre):
-    t = card.data["training"]
+def test_the_card_records_how_each_tier_was_made(card, tiers):
+    fast, slow = tiers
+    s, f = card.model("slow"), card.model("fast")
     for key in ("seed", "n_train", "epochs", "height", "width", "batch_size", "lr"):
-        assert key in t["config"]
-    assert t["test_mse_normalized"] > 0 and len(t["history"]) == t["config"]["epochs"]
-    assert (pre.height, pre.width) == (t["config"]["height"], t["config"]["width"]) == card.input_size
-    q = card.data["quantization"]
-    assert q["engine"] == "x86" and q["n_calibration"] > 0
+        assert key in s["training"]["config"] and key in f["training"]["config"]
+    assert len(s["training"]["history"]) == s["training"]["config"]["epochs"]
+    fc = f["training"]["config"]
+    assert len(f["training"]["history"]) == fc["epochs"] + fc["qat_epochs"] and fc["qat_epochs"] >= 1
+    assert [h["phase"] for h in f["training"]["history"]][-1] == "qat"
+    # the fast tier sees half the slow model's side
+    assert card.input_size("slow") == (72, 128) and card.input_size("fast") == (36, 64)
+    assert (fast.preprocessor.height, slow.preprocessor.height) == (36, 72)
+    assert f["identity"] == fast.identity and s["identity"] == slow.identity
+    assert fast.score_names == ("gap_head",)
+    # the trunk is int8, the heads float
+    kinds = {type(m).__name__ for m in fast.model.modules()}
+    assert "QuantizedConvReLU2d" in kinds and isinstance(fast.model.head, torch.nn.Linear)
+    assert card.data["runs"] and card.data["evaluation"]["n"] >= 2000
 
 
-def test_slow_model_beats_a_trivial_predictor_by_a_wide_margin(test_set, outputs):
-    _, _, y = test_set
-    slow, _ = outputs
+def test_the_selector_calibration_images_touch_no_other_stage(card):
+    roles = card.data["data"]
+    names = {r["role"] for r in roles}
+    assert {"slow.train", "slow.val", "fast.train", "fast.val", "selector.calibration", "evaluation.test"} <= names
+
+    def overlap(a, b):
+        return a["split"] == b["split"] and a["start"] < b["start"] + b["n"] and b["start"] < a["start"] + a["n"]
+
+    cal = next(r for r in roles if r["role"] == "selector.calibration")
+    for r in roles:
+        if r is not cal:
+            assert not overlap(cal, r), f"the selector's calibration images overlap {r['role']}"
+    fitting = [r for r in roles if r["role"].endswith((".train", ".val"))]
+    tests = [r for r in roles if r["role"].endswith(".test")]
+    assert not any(overlap(t, f) for t in tests for f in fitting)
+    # and the shipped calibration says it was fitted on exactly those images
+    m = Calibration.load(ASSETS / "selector_calibration.json").metadata
+    assert (m["split"], m["start"], m["n"]) == (cal["split"], cal["start"], cal["n"]) == CALIBRATION_IMAGES
+
+
+def test_both_tiers_beat_a_trivial_predictor_and_the_fast_one_is_the_worse(pairs):
+    y = pairs["y_true"]
     trivial = _mse(np.broadcast_to(y.mean(axis=0), y.shape), y)
-    assert _mse(slow, y) < 0.1 * trivial
+    slow, fast = _mse(pairs["y_slow"], y), _mse(pairs["y_fast"], y)
+    assert slow < 0.002 * trivial and fast < 0.02 * trivial
+    assert fast > slow
 
 
-def test_int8_outputs_stay_close_to_fp32(test_set, outputs):
-    _, _, y = test_set
-    slow, fast = outputs
-    diff = np.abs(fast - slow)
-    assert diff.mean() < 0.05  # normalized units: 0.5 m of d, 1.5 deg of theta
-    trivial = _mse(np.broadcast_to(y.mean(axis=0), y.shape), y)
-    assert _mse(fast, y) < 0.15 * trivial
-    assert _mse(fast, slow) > 0  # and it is a different model
+def test_the_fast_tiers_score_ranks_its_own_gap(pairs):
+    gap = np.square(pairs["y_fast"] - pairs["y_slow"]).sum(axis=1)
+    assert spearman(pairs["score:gap_head"], gap) > 0.3
+    night = pairs["condition"] == "night"
+    assert pairs["score:gap_head"][night].mean() > pairs["score:gap_head"][~night].mean()
 
 
-def test_int8_model_is_rebuilt_identically_from_the_fp32_weights(card, pre, test_set):
-    q = card.data["quantization"]
-    x_cal = _calibration_inputs(pre, q["n_calibration"], q["seed"])
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", DeprecationWarning)  # the quantization deprecations are filtered
-        rebuilt = build_fast(load_slow().state_dict(), torch.from_numpy(x_cal))
-    _, x, _ = test_set
-    np.testing.assert_array_equal(predict_numpy(rebuilt, x[:32]), predict_numpy(load_fast(), x[:32]))
-
-
-def test_predictor_serves_bytes_of_any_size_in_three_timed_stages(test_set):
-    images, _, y = test_set
-    p = Predictor.load("slow")
-    buf = io.BytesIO()
-    Image.fromarray(images[0]).resize((720, 400)).convert("L").save(buf, "JPEG")
-    png = io.BytesIO()
-    Image.fromarray(images[1]).save(png, "PNG")
-    preds = p.predict([buf.getvalue(), png.getvalue(), images[2]])
-    assert [q.model for q in preds] == ["slow"] * 3
-    assert abs(preds[1].d_m / 10 - y[1, 0]) < 0.15 and abs(preds[2].theta_deg / 30 - y[2, 1]) < 0.15
-    t = preds[0].timings
-    assert t.batch_size == 3 and t.inference_ms > 0 and t.preprocess_ms > 0
-    d = preds[0].to_dict()
-    assert set(d) == {"model", "d_m", "theta_deg", "normalized", "timings"}
-    json.dumps(d)
-
-
-def test_shipped_selector_calibration_round_trips():
-    path = MODEL_CARD.parent / "selector_calibration.json"
-    cal = Calibration.load(path)
+def test_the_shipped_calibration_belongs_to_the_shipped_fast_tier(tiers, pairs):
+    fast, _ = tiers
+    cal = Calibration.load(MODEL_CARD.parent / "selector_calibration.json")
     assert Calibration.from_dict(json.loads(cal.to_json())) == cal
-    assert cal.output_dim == 2 and cal.M_source == "physical" and cal.table is not None
-    est = cal.estimator("empirical")
-    assert est.estimate(np.array([[0.1, -0.2], [0.9, 0.8]])).shape == (2,)
+    assert cal.M_source == "physical" and cal.finite_sample and cal.table.feature == "score:gap_head"
+    cal.table.check_source(fast.identity)
+    # the table is monotone and spans a wide range of expected gaps
+    v = cal.table.values
+    assert all(b >= a for a, b in zip(v, v[1:], strict=False)) and v[-1] > 10 * v[0]
+    policy = make_policy("selector", estimator=cal.estimator("empirical"))
+    a = policy.actions(pairs["y_fast"], 0.05, _weights(0.02), scores={"gap_head": pairs["score:gap_head"]})
+    assert 0.05 < a.mean() < 0.95  # graded, not all or nothing
+
+
+def _weights(lam):
+    from selector import RewardWeights
+
+    return RewardWeights.from_lambda(lam)
+
+
+def test_predictor_serves_bytes_of_any_size_in_three_timed_stages(tiers):
+    images, poses = generate("test", 3)
+    y = poses.targets
+    for p in tiers:
+        buf = io.BytesIO()
+        Image.fromarray(images[0]).resize((720, 400)).convert("L").save(buf, "JPEG")
+        png = io.BytesIO()
+        Image.fromarray(images[1]).save(png, "PNG")
+        preds = p.predict([buf.getvalue(), png.getvalue(), images[2]])
+        assert [q.model for q in preds] == [p.kind] * 3
+        assert abs(preds[1].d_m / 10 - y[1, 0]) < 0.15 and abs(preds[2].theta_deg / 30 - y[2, 1]) < 0.15
+        t = preds[0].timings
+        assert t.batch_size == 3 and t.inference_ms > 0 and t.preprocess_ms > 0
+        d = preds[0].to_dict()
+        assert set(d) == {"model", "d_m", "theta_deg", "normalized", "scores", "timings"}
+        assert set(d["scores"]) == set(p.score_names)
+        json.dumps(d)
+
+
+def test_answers_are_clipped_to_the_label_box(tiers):
+    noise = np.random.default_rng(0).integers(0, 256, (8, 200, 360, 3), dtype=np.uint8)
+    for p in tiers:
+        y, _ = p.outputs(p.preprocessor.batch(noise))
+        assert (np.abs(y[:, 0]) <= 1.0).all() and (np.abs(y[:, 1]) <= 25 / 30 + 1e-9).all()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scenarios.taxinet import evaluate_offline
+from scenarios.taxinet import evaluate_offline, lambda_sweep, sweep_checks
 from selector import Costs, RewardWeights, calibrate
 
 
@@ -40,3 +40,60 @@ def test_offline_scoring_orders_the_policies():
     # the cost of every step is c_fast + a * c_slow
     assert s["slow"]["mean_cost"] == pytest.approx(0.017) and s["fast"]["mean_cost"] == 0.0
     assert len(res.curves["oracle"]["mean"]) == len(res.steps)
+
+
+def _scored_pairs(rng, n):
+    """A fast tier that knows its error: the error scale is exp(v / 2) and the tier reports v, noisily."""
+    y_true = rng.uniform(-0.8, 0.8, size=(n, 2))
+    y_slow = y_true + rng.normal(0, 0.005, size=(n, 2))
+    v = rng.normal(-7.5, 1.2, n)
+    y_fast = y_slow + rng.normal(size=(n, 2)) * np.exp(v / 2)[:, None]
+    return {"y_fast": y_fast, "y_slow": y_slow, "y_true": y_true, "score:gap_head": v + rng.normal(0, 0.4, n)}
+
+
+@pytest.fixture(scope="module")
+def scored():
+    rng = np.random.default_rng(1)
+    cal_pairs, test = _scored_pairs(rng, 4000), _scored_pairs(rng, 8000)
+    cal = calibrate(cal_pairs["y_fast"], cal_pairs["y_slow"], cal_pairs["y_true"], delta=0.05, M=6.8,
+                    feature="score:gap_head", scores={"gap_head": cal_pairs["score:gap_head"]}, n_bins=24,
+                    min_count=50)
+    return cal, cal_pairs, test
+
+
+@pytest.mark.parametrize("accounting", ["lemma1", "theorem1"])
+def test_both_accountings_score_against_their_reference(scored, accounting):
+    cal, cal_pairs, test = scored
+    costs = Costs(c_fast=0.0, c_slow=0.017)
+    res = evaluate_offline(test, cal, costs, setting="t", accounting=accounting, weights=RewardWeights(1.0, 0.05),
+                           cal_pairs=cal_pairs, seeds=3)
+    s = res.summaries
+    if accounting == "lemma1":
+        # against the slow output, Slow has no loss and the oracle offloads every frame with a gap above the cut
+        assert s["slow"]["mean_loss"] == 0.0
+        gap = ((test["y_fast"] - test["y_slow"]) ** 2).sum(axis=1)
+        assert s["oracle"]["slow_share"] == pytest.approx(np.mean(gap > 0.05 * 0.017))
+    else:
+        assert s["slow"]["mean_loss"] > 0
+    tot = {k: v["total_reward_mean"] for k, v in s.items()}
+    assert tot["oracle"] >= max(tot.values()) - 1e-12
+    assert tot["selector:empirical"] > max(tot["fast"], tot["slow"], tot["random"])
+    assert res.to_dict()["accounting"] == accounting
+    assert s["fast"]["step_loss_p25"] <= s["fast"]["step_loss_p75"]
+
+
+def test_the_lambda_sweep_grades_and_its_checks_read_it(scored):
+    cal, cal_pairs, test = scored
+    sweep = lambda_sweep(test, cal, Costs(c_fast=0.0, c_slow=0.017), np.logspace(-3, 1, 17), accounting="lemma1",
+                         cal_pairs=cal_pairs, bootstrap=50)
+    shares = [r["policies"]["selector:empirical"]["slow_share"] for r in sweep["points"]]
+    assert shares[0] > 0.95 and shares[-1] < 0.05 and all(b <= a for a, b in zip(shares, shares[1:], strict=False))
+    # a score that knows the error: well above random routing, below the oracle
+    assert 0.6 < sweep["apgr"]["selector:empirical"] < sweep["apgr"]["oracle"]
+    c = sweep_checks(sweep)
+    assert c["apgr"] == sweep["apgr"]["selector:empirical"] and not c["worse_beyond_noise"]
+    for r in c["at_oracle_band"]:
+        assert 0.35 <= r["oracle_slow_share"] <= 0.5 and r["improvement"] > 0 and r["gap_to_oracle"] >= 0
+    for r in sweep["points"]:
+        lo, hi = r["policies"]["selector:empirical"]["loss_ci"]
+        assert 0 <= lo <= r["policies"]["selector:empirical"]["mean_loss"] <= hi

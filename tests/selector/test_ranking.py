@@ -25,7 +25,8 @@ from selector.ranking import (
 )
 
 HYP = settings(max_examples=60, deadline=None, database=None)
-values = hnp.arrays(np.float64, st.integers(2, 40), elements=st.floats(-5, 5, allow_nan=False).map(lambda v: round(v, 1)))
+values = hnp.arrays(np.float64, st.integers(2, 40),
+                    elements=st.floats(-5, 5, allow_nan=False).map(lambda v: round(v, 1)))
 
 
 @HYP

@@ -1,0 +1,334 @@
+"""Training the fast tier: a ResNet-18 student distilled from the slow model, with a head that ranks its own gap.
+
+The student (:class:`perception.fast_tier.FastTierNet`) sees the frame at a reduced resolution (36x64 by
+default, half the slow model's side) and learns two things from the slow model's outputs ``y_slow`` on the
+same frames:
+
+* the regression, by MSE to ``y_slow`` (distillation: Lemma 1's gap ``L(y_fast, y_slow)`` is the loss);
+* a score ``s`` per frame that orders frames by their realized gap ``e = ||y_fast - y_slow||^2`` (computed
+  on the fly from the student's current answer, without gradient). ``gap_loss="rank"`` is a RankNet loss
+  over the pairs of a batch whose log gaps differ by more than ``rank_margin``, plus a light MSE that keeps
+  ``s`` near ``log e``; ``"nll"`` is the negative log-likelihood of ``e`` under an exponential law of mean
+  ``exp(s)``, a proper scoring rule whose minimizer is ``log E[e | x]``. The score's gradient reaches the trunk
+  with weight ``gap_weight`` (0 detaches it), so the trunk learns features of difficulty, not only of pose.
+
+Training runs in two phases: ``epochs`` in float, then ``qat_epochs`` quantization-aware (fake quantization
+in the trunk, observers and batch-norm statistics frozen for the last half), then the trunk is converted to
+int8. Every image is rendered once, resized for both models, and cached with the teacher's outputs in
+``OUT/data_*.npz``; each epoch's order is a permutation seeded by ``[seed, epoch]``; checkpoints make the run
+resumable at any step with the same result.
+
+Images: the student trains on the train split, is monitored (never selected) on a validation range of the
+calibration split; the selector's calibration uses another, disjoint range (see :mod:`perception.pipeline`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from numpy.typing import NDArray
+
+from perception.dataset import _CHUNK, render_resized
+from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
+from perception.preprocess import Preprocessor
+
+__all__ = ["DistillConfig", "distill", "distillation_set", "gap_loss_fn"]
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    out: str = "runs/models/fast"
+    n_train: int = 60_000
+    train_start: int = 0
+    n_val: int = 2_000
+    val_start: int = 1_000
+    epochs: int = 4
+    qat_epochs: int = 1
+    batch_size: int = 128
+    lr: float = 2e-3
+    qat_lr: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 200
+    height: int = 36
+    width: int = 64
+    gap_loss: Literal["rank", "nll"] = "rank"
+    gap_weight: float = 0.01
+    rank_margin: float = 0.25
+    hidden: int = 128
+    views: int = 2
+    seed: int = 0
+    init_seed: int | None = None
+    threads: int = 2
+    workers: int = 2
+    checkpoint_every: int = 200
+
+    def __post_init__(self) -> None:
+        for name in ("n_train", "n_val", "epochs", "batch_size", "threads", "workers", "checkpoint_every", "hidden"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if self.qat_epochs < 0 or self.train_start < 0 or self.val_start < 0:
+            raise ValueError("qat_epochs, train_start and val_start must be >= 0")
+        if not (self.lr > 0 and self.qat_lr > 0 and self.weight_decay >= 0 and self.gap_weight >= 0):
+            raise ValueError("lr and qat_lr must be > 0; weight_decay and gap_weight >= 0")
+        if self.views not in (1, 2):
+            raise ValueError("views must be 1 or 2")
+        if self.gap_loss not in ("rank", "nll"):
+            raise ValueError(f"gap_loss must be 'rank' or 'nll', got {self.gap_loss!r}")
+        if self.n_train < self.batch_size:
+            raise ValueError("n_train must be at least one batch")
+
+
+def _bar(*, total: int, desc: str, unit: str, quiet: bool) -> Any:
+    from tqdm import tqdm
+
+    # a log file (not a terminal) gets a line every 30 s instead of a redrawn bar
+    tty = sys.stderr.isatty()
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=quiet, dynamic_ncols=tty,
+                mininterval=0.1 if tty else 30.0, ascii=not tty)
+
+
+def distillation_set(
+    teacher: Callable[[NDArray[np.float32]], NDArray[np.float32]], teacher_pre: Preprocessor,
+    student_pre: Preprocessor, split: str, start: int, n: int, *, seed: int = 0, workers: int = 2,
+    desc: str = "render", quiet: bool = False,
+) -> dict[str, NDArray[Any]]:
+    """Render images ``start .. start + n`` of ``split``; the student's inputs and the teacher's outputs.
+
+    Returns ``x`` (``uint8``, the student's size), ``y_slow`` and ``y_true`` (normalized) and ``condition``.
+    Chunks are rendered by ``workers`` processes while this one runs the teacher.
+    """
+    sizes = ((teacher_pre.height, teacher_pre.width), (student_pre.height, student_pre.width))
+    bounds = []
+    k = start
+    while k < start + n:
+        step = min(_CHUNK - k % _CHUNK, start + n - k)  # chunk-aligned, so each render is one chunk
+        bounds.append((k, step))
+        k += step
+    xs, ys, yt, cs = [], [], [], []
+    bar = _bar(total=n, desc=desc, unit="img", quiet=quiet)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(render_resized, split, b, m, seed, sizes) for b, m in bounds]
+        for fut in futures:
+            (big, small), targets, conds = fut.result()
+            ys.append(teacher(teacher_pre.normalize(big)))
+            xs.append(small)
+            yt.append(targets)
+            cs.append(conds)
+            bar.update(len(small))
+    bar.close()
+    return {"x": np.concatenate(xs), "y_slow": np.concatenate(ys).astype(np.float32),
+            "y_true": np.concatenate(yt).astype(np.float32), "condition": np.concatenate(cs)}
+
+
+def _cached_set(path: Path, build: Callable[[], dict[str, NDArray[Any]]], meta: dict[str, Any]) -> dict[str, Any]:
+    meta = json.loads(json.dumps(meta))  # tuples become lists, as they come back from the file
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            if json.loads(str(z["meta"])) == meta:
+                return {k: z[k] for k in z.files if k != "meta"}
+    data = build()
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, meta=np.asarray(json.dumps(meta)), **data)  # type: ignore[arg-type]
+    tmp.replace(path)
+    return data
+
+
+def gap_loss_fn(kind: str, s: torch.Tensor, e: torch.Tensor, margin: float) -> torch.Tensor:
+    """The score's loss for realized gaps ``e`` (no gradient through ``e``)."""
+    t = torch.log(e + 1e-8)
+    if kind == "nll":
+        v = s.clamp(-25.0, 10.0)
+        return (v + e * torch.exp(-v)).mean() - (t + 1).mean()  # the constant makes the minimum 0
+    ds = s[:, None] - s[None, :]
+    dt = t[:, None] - t[None, :]
+    mask = dt > margin
+    rank = F.softplus(-ds[mask]).mean() if bool(mask.any()) else s.sum() * 0
+    return rank + 0.05 * F.mse_loss(s, t)
+
+
+def _schedule(step: int, total: int, warmup: int) -> float:
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
+
+
+def _outputs(model: FastTierNet, x: NDArray[np.uint8], pre: Preprocessor, batch: int = 256) -> NDArray[np.float32]:
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(x), batch):
+            out.append(model(torch.from_numpy(pre.normalize(x[i:i + batch]))).numpy())
+    return np.concatenate(out)
+
+
+def _val_figures(out: NDArray[np.float32], data: dict[str, NDArray[Any]]) -> dict[str, float]:
+    from selector.ranking import headroom_recovered, spearman
+
+    y, s = out[:, :2].astype(np.float64), out[:, 2].astype(np.float64)
+    e = np.square(y - data["y_slow"]).sum(axis=1)
+    return {"mse_to_slow": float(e.mean()), "mse_to_true": float(np.square(y - data["y_true"]).sum(axis=1).mean()),
+            "score_spearman": spearman(s, e), "score_headroom": headroom_recovered(s, e)}
+
+
+def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preprocessor, *, resume: bool = False,
+            quiet: bool = False, max_steps: int | None = None) -> dict[str, Any] | None:
+    """Train, quantize and save the fast tier; returns its record, or ``None`` when ``max_steps`` stopped it."""
+    from perception.models import load_slow, predict_numpy, quantization_warnings_filtered
+
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    pre = Preprocessor(cfg.height, cfg.width)
+    teacher_model = load_slow(teacher_path)
+
+    def teacher(x: NDArray[np.float32]) -> NDArray[np.float32]:
+        return predict_numpy(teacher_model, x, batch_size=64)
+
+    t0 = time.perf_counter()
+    meta = {"teacher": str(teacher_path), "teacher_pre": teacher_pre.to_dict(), "pre": pre.to_dict(), "seed": cfg.seed}
+    train = _cached_set(out / "data_train.npz", lambda: distillation_set(
+        teacher, teacher_pre, pre, "train", cfg.train_start, cfg.n_train, seed=cfg.seed, workers=cfg.workers,
+        desc="render train", quiet=quiet), meta | {"split": "train", "start": cfg.train_start, "n": cfg.n_train})
+    val = _cached_set(out / "data_val.npz", lambda: distillation_set(
+        teacher, teacher_pre, pre, "calibration", cfg.val_start, cfg.n_val, seed=cfg.seed, workers=cfg.workers,
+        desc="render val", quiet=quiet), meta | {"split": "calibration", "start": cfg.val_start, "n": cfg.n_val})
+    data_s = time.perf_counter() - t0
+
+    init_seed = cfg.seed if cfg.init_seed is None else cfg.init_seed  # data stay those of ``seed``
+    torch.manual_seed(init_seed)
+    model = FastTierNet(cfg.hidden, cfg.views)
+    steps_per_epoch = cfg.n_train // cfg.batch_size
+    float_steps = steps_per_epoch * cfg.epochs
+    total = float_steps + steps_per_epoch * cfg.qat_epochs
+    step, history = 0, []
+
+    def make_opt(m: FastTierNet, phase: str) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+        lr = cfg.lr if phase == "float" else cfg.qat_lr
+        n = float_steps if phase == "float" else total - float_steps
+        warm = cfg.warmup_steps if phase == "float" else 0
+        opt = torch.optim.AdamW(m.parameters(), lr=lr, weight_decay=cfg.weight_decay)
+        return opt, torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _schedule(s, n, warm))
+
+    phase = "float"
+    if resume:
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        saved = DistillConfig(**json.loads(ck["config"]))
+        if saved != cfg:
+            raise ValueError(f"--resume: the checkpoint was made with another configuration: {saved}")
+        phase = str(ck["phase"])
+        if phase == "qat":
+            prepare_qat(model)
+        with quantization_warnings_filtered():
+            model.load_state_dict(ck["model"])
+        opt, sched = make_opt(model, phase)
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        step, history = int(ck["step"]), json.loads(ck["history"])
+        print(f"resuming the fast tier at step {step} of {total} ({phase})", file=sys.stderr)
+    else:
+        opt, sched = make_opt(model, phase)
+
+    def save_checkpoint() -> None:
+        tmp = ckpt_path.with_suffix(".tmp")
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                    "step": step, "phase": phase, "config": json.dumps(asdict(cfg)),
+                    "history": json.dumps(history)}, tmp)
+        tmp.replace(ckpt_path)
+
+    x_train, y_train = train["x"], torch.from_numpy(train["y_slow"])
+    stop_at = total if max_steps is None else min(total, step + max_steps)
+    bar = _bar(total=total, desc="fast tier", unit="step", quiet=quiet)
+    bar.update(step)
+    t_train, start_step = time.perf_counter(), step
+    qat_freeze_at = float_steps + (total - float_steps) // 2
+    running: list[tuple[float, float]] = []
+    while step < stop_at:
+        if phase == "float" and step >= float_steps:
+            phase = "qat"
+            prepare_qat(model)
+            opt, sched = make_opt(model, phase)
+        if phase == "qat" and step >= qat_freeze_at:
+            model.apply(torch.ao.quantization.disable_observer)
+            model.apply(torch.ao.nn.intrinsic.qat.freeze_bn_stats)
+        epoch = step // steps_per_epoch
+        order = np.random.default_rng([init_seed, epoch]).permutation(cfg.n_train)
+        b = step % steps_per_epoch
+        idx = np.sort(order[b * cfg.batch_size:(b + 1) * cfg.batch_size])
+        model.train()
+        x = torch.from_numpy(pre.normalize(x_train[idx]))
+        y_slow = y_train[idx]
+        y, s = model.both(x, detach_gap=cfg.gap_weight == 0)
+        err = (y - y_slow).square().sum(dim=1)
+        reg = err.mean()
+        gap = gap_loss_fn(cfg.gap_loss, s, err.detach(), cfg.rank_margin)
+        loss = reg + cfg.gap_weight * gap if cfg.gap_weight > 0 else reg + gap
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        step += 1
+        running.append((reg.item(), gap.item()))
+        bar.update(1)
+        bar.set_postfix(phase=phase, mse=f"{np.mean([r[0] for r in running[-50:]]):.5f}",
+                        gap=f"{np.mean([r[1] for r in running[-50:]]):.3f}", refresh=False)
+        if step % cfg.checkpoint_every == 0 or step == stop_at:
+            save_checkpoint()
+        if step % steps_per_epoch == 0:
+            v = _val_figures(_outputs(model, val["x"], pre), val)
+            history.append({"epoch": step // steps_per_epoch, "phase": phase, "step": step,
+                            "train_mse_to_slow": float(np.mean([r[0] for r in running])),
+                            "train_gap_loss": float(np.mean([r[1] for r in running])),
+                            "val": v, "elapsed_s": time.perf_counter() - t_train})
+            running = []
+            bar.write(f"epoch {history[-1]['epoch']} ({phase}): train MSE to slow "
+                      f"{history[-1]['train_mse_to_slow']:.5f}; val MSE to slow {v['mse_to_slow']:.5f}, to truth "
+                      f"{v['mse_to_true']:.5f}; score Spearman {v['score_spearman']:.3f}, headroom "
+                      f"{v['score_headroom']:.3f}")
+            save_checkpoint()
+    bar.close()
+    train_s = time.perf_counter() - t_train
+    if step < total:
+        print(f"stopped at step {step} of {total}; continue with --resume", file=sys.stderr)
+        return None
+
+    if cfg.qat_epochs == 0:
+        prepare_qat(model)  # observers only: calibrate them on training images before converting
+        model.eval()
+        with torch.inference_mode():
+            for i in range(0, 2048, 256):
+                model(torch.from_numpy(pre.normalize(x_train[i:i + 256])))
+    int8 = convert_fast_tier(model)
+    weights = out / "fast_tier_int8.pt"
+    torch.save(int8.state_dict(), weights)
+    v8 = _val_figures(_outputs(int8, val["x"], pre), val)
+    record = {
+        "config": asdict(cfg),
+        "preprocess": pre.to_dict(),
+        "teacher": {"weights": str(teacher_path), "preprocess": teacher_pre.to_dict()},
+        "history": history,
+        "val_int8": v8,
+        "data_s": data_s,
+        "train_s": train_s,
+        "train_images_per_s": cfg.batch_size * (step - start_step) / max(train_s, 1e-9),
+        "size_mb": weights.stat().st_size / 1e6,
+        "torch": torch.__version__,
+    }
+    (out / "training.json").write_text(json.dumps(record, indent=2) + "\n")
+    print(f"fast tier (int8): val MSE to slow {v8['mse_to_slow']:.5f}, to truth {v8['mse_to_true']:.5f}; "
+          f"score Spearman {v8['score_spearman']:.3f}, headroom {v8['score_headroom']:.3f}", file=sys.stderr)
+    return record

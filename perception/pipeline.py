@@ -1,0 +1,272 @@
+"""``edgecloud-train`` (``make models``): the whole training protocol in one resumable command.
+
+Stages, each written to its own folder under ``--out`` and skipped when its result is already there (an
+interrupted stage resumes from its checkpoint; run the same command again):
+
+1. ``slow``: the full ResNet-18 (fp32, 72x128) on the train split (:mod:`perception.train`), or, with
+   ``--slow-from ASSETS``, the slow model of an earlier run, its training record kept;
+2. ``fast``: the fast tier, distilled from the slow model with its gap head, trained quantization-aware and
+   converted to int8 (:mod:`perception.distill`);
+3. ``assets``: both weights and the model card in ``OUT/assets``;
+4. ``calibrate``: the selector's calibration on its own calibration-split images
+   (:mod:`perception.selector_calibration`);
+5. ``evaluate``: both tiers on the test split, per condition, and their latencies side by side.
+
+The model card records, for every stage, its configuration and measurements, and in ``data`` which images
+each stage used (a test checks that the selector's calibration images touch no other stage's).
+``edgecloud-perception install --from OUT/assets`` makes the result the shipped models.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from perception.distill import DistillConfig
+from perception.train import TrainConfig
+
+__all__ = ["STAGES", "data_roles", "main", "run"]
+
+STAGES = ("slow", "fast", "assets", "calibrate", "evaluate")
+SLOW_WEIGHTS_NAME = "resnet18_taxinet_fp32.pt"
+FAST_WEIGHTS_NAME = "fast_tier_int8.pt"
+
+
+def data_roles(slow: dict[str, Any], fast: DistillConfig, calibration: tuple[str, int, int],
+               n_test: int, seed: int) -> list[dict[str, Any]]:
+    """Which images each stage used: ``(split, start, n)`` per role, for the model card."""
+    s = slow["config"]
+    roles = [
+        {"role": "slow.train", "split": "train", "start": 0, "n": s["n_train"], "seed": s["seed"],
+         "used_for": "fitting the slow model"},
+        {"role": "slow.val", "split": "calibration", "start": 0, "n": s["n_val"], "seed": s["seed"],
+         "used_for": "the slow model's per-epoch validation MSE (reported; no selection, no early stopping)"},
+        {"role": "slow.test", "split": "test", "start": 0, "n": s["n_test"], "seed": s["seed"],
+         "used_for": "the slow model's test MSE after training (reported)"},
+        {"role": "fast.train", "split": "train", "start": fast.train_start, "n": fast.n_train, "seed": fast.seed,
+         "used_for": "distillation, the gap head, quantization-aware training and its observers"},
+        {"role": "fast.val", "split": "calibration", "start": fast.val_start, "n": fast.n_val, "seed": fast.seed,
+         "used_for": "the fast tier's per-epoch validation (reported; no selection, no early stopping)"},
+        {"role": "selector.calibration", "split": calibration[0], "start": calibration[1], "n": calibration[2],
+         "seed": seed, "used_for": "the selector's gap table, epsilon and M"},
+        {"role": "evaluation.test", "split": "test", "start": 0, "n": n_test, "seed": seed,
+         "used_for": "the figures of the model card (evaluate)"},
+    ]
+    return roles
+
+
+def _copy(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_suffix(dst.suffix + ".tmp")
+    shutil.copyfile(src, tmp)
+    tmp.replace(dst)
+
+
+def _slow_from(assets: Path, dest: Path) -> dict[str, Any]:
+    """Take the slow model and its training record from an assets folder (a model card of either layout)."""
+    card = json.loads((assets / "model_card.json").read_text())
+    if "models" in card:
+        entry = card["models"]["slow"]
+        weights, record = assets / entry["weights"], entry["training"]
+    else:  # the layout before the fast tier had its own network: one preprocessing, one training record
+        weights, record = assets / SLOW_WEIGHTS_NAME, card["training"]
+    if not weights.is_file():
+        raise FileNotFoundError(f"--slow-from: {weights} not found")
+    _copy(weights, dest / SLOW_WEIGHTS_NAME)
+    record = dict(record) | {"reused_from": str(assets)}
+    (dest / "training.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from: Path | None = None,
+        calibration: tuple[str, int, int] | None = None, n_test: int = 2000, seed: int = 0, threads: int = 2,
+        stages: Sequence[str] = STAGES, quiet: bool = False) -> dict[str, Any] | None:
+    """Run (or resume) the protocol; returns the model card, or ``None`` if a stage stopped early."""
+    import torch
+
+    from perception.distill import distill
+    from perception.models import weights_identity
+    from perception.preprocess import Preprocessor
+    from perception.selector_calibration import CALIBRATION_IMAGES
+    from perception.train import train
+
+    calibration = calibration or CALIBRATION_IMAGES
+    torch.set_num_threads(threads)
+    out.mkdir(parents=True, exist_ok=True)
+    times: dict[str, float] = {}
+    slow_dir, fast_dir, assets = out / "slow", out / "fast", out / "assets"
+
+    # 1. slow
+    t = time.perf_counter()
+    slow_record_path = slow_dir / "training.json"
+    if not slow_record_path.is_file():
+        if "slow" not in stages:
+            raise FileNotFoundError(f"{slow_record_path} missing: run the slow stage first")
+        if slow_from is not None:
+            _slow_from(slow_from, slow_dir)
+        else:
+            rec = train(slow_cfg, resume=(slow_dir / "checkpoint.pt").is_file(), quiet=quiet)
+            if rec is None:
+                return None
+    slow_record = json.loads(slow_record_path.read_text())
+    times["slow"] = time.perf_counter() - t
+    teacher_pre = Preprocessor.from_dict(slow_record["preprocess"])
+
+    # 2. fast
+    t = time.perf_counter()
+    fast_record_path = fast_dir / "training.json"
+    if "fast" in stages and not fast_record_path.is_file():
+        rec = distill(fast_cfg, slow_dir / SLOW_WEIGHTS_NAME, teacher_pre,
+                      resume=(fast_dir / "checkpoint.pt").is_file(), quiet=quiet)
+        if rec is None:
+            return None
+    if not fast_record_path.is_file():
+        return None
+    fast_record = json.loads(fast_record_path.read_text())
+    times["fast"] = time.perf_counter() - t
+
+    # 3. assets: weights and the model card
+    _copy(slow_dir / SLOW_WEIGHTS_NAME, assets / SLOW_WEIGHTS_NAME)
+    _copy(fast_dir / FAST_WEIGHTS_NAME, assets / FAST_WEIGHTS_NAME)
+    card_path = assets / "model_card.json"
+    card: dict[str, Any] = json.loads(card_path.read_text()) if card_path.is_file() else {}
+    card["models"] = {
+        "slow": {"architecture": "resnet18", "weights": SLOW_WEIGHTS_NAME, "outputs": ["d", "theta"],
+                 "description": "torchvision resnet18(weights=None), fp32, 2-output regression head (d/10, theta/30)",
+                 "preprocess": slow_record["preprocess"], "identity": weights_identity(assets / SLOW_WEIGHTS_NAME),
+                 "training": slow_record},
+        "fast": {"architecture": "fast_tier", "weights": FAST_WEIGHTS_NAME, "hidden": fast_record["config"]["hidden"],
+                 "views": fast_record["config"].get("views", 1),
+                 "outputs": ["d", "theta", "gap_head"],
+                 "description": "ResNet-18 student (torchvision quantizable trunk, weights=None), int8 trunk "
+                                "(QAT, x86 engine), float regression and gap heads",
+                 "preprocess": fast_record["preprocess"], "identity": weights_identity(assets / FAST_WEIGHTS_NAME),
+                 "training": fast_record},
+    }
+    card["data"] = data_roles(slow_record, DistillConfig(**fast_record["config"]), calibration, n_test, seed)
+    card_path.write_text(json.dumps(card, indent=2, allow_nan=False) + "\n")
+
+    from perception.predictor import Predictor
+
+    fast = Predictor.load("fast", assets=assets, threads=threads)
+    slow = Predictor.load("slow", assets=assets, threads=threads)
+
+    # 4. calibrate
+    t = time.perf_counter()
+    cal_path = assets / "selector_calibration.json"
+    if "calibrate" in stages:
+        from perception.selector_calibration import calibrate_selector
+
+        cal, _ = calibrate_selector(fast, slow, images=calibration, seed=seed)
+        cal.save(cal_path)
+        card["selector_calibration"] = {"file": cal_path.name, "images": list(calibration),
+                                        "feature": cal.table.feature if cal.table else None,
+                                        "source": cal.table.source if cal.table else None}
+        if not quiet:
+            print(cal.summary(), file=sys.stderr)
+    times["calibrate"] = time.perf_counter() - t
+
+    # 5. evaluate
+    t = time.perf_counter()
+    if "evaluate" in stages:
+        from perception.cli import bench_models, evaluate_models
+
+        card["evaluation"] = evaluate_models(assets, n_test, seed, threads)
+        card["benchmark"] = bench_models(assets, threads, repeats=50)
+    times["evaluate"] = time.perf_counter() - t
+    card.setdefault("runs", []).append({"finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                                        "command": "edgecloud-train " + " ".join(sys.argv[1:]),
+                                        "stages": list(stages), "seconds": times,
+                                        "slow_reused_from": None if slow_from is None else str(slow_from)})
+    card_path.write_text(json.dumps(card, indent=2, allow_nan=False) + "\n")
+    return card
+
+
+def build_parser() -> argparse.ArgumentParser:
+    s, f = TrainConfig(), DistillConfig()
+    p = argparse.ArgumentParser(prog="edgecloud-train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", default="runs/models", help="folder of the run: slow/, fast/, assets/")
+    p.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {', '.join(STAGES)}")
+    p.add_argument("--slow-from", type=Path, default=None,
+                   help="take the slow model from this assets folder instead of training it")
+    p.add_argument("--seed", type=int, default=0, help="seed of data, initialization and order")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--n-test", type=int, default=2000, help="test images for the model card's evaluation")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    g = p.add_argument_group("slow model")
+    g.add_argument("--slow-n-train", type=int, default=s.n_train, help="training images (train split)")
+    g.add_argument("--slow-n-val", type=int, default=s.n_val, help="validation images (calibration split)")
+    g.add_argument("--slow-epochs", type=int, default=s.epochs, help="passes over the training images")
+    g.add_argument("--slow-batch-size", type=int, default=s.batch_size, help="images per step")
+    g.add_argument("--slow-lr", type=float, default=s.lr, help="peak learning rate (AdamW, cosine)")
+    g.add_argument("--slow-height", type=int, default=s.height, help="input height")
+    g.add_argument("--slow-width", type=int, default=s.width, help="input width")
+    g = p.add_argument_group("fast tier")
+    g.add_argument("--fast-n-train", type=int, default=f.n_train, help="training images (train split)")
+    g.add_argument("--fast-n-val", type=int, default=f.n_val, help="validation images (calibration split)")
+    g.add_argument("--fast-epochs", type=int, default=f.epochs, help="float epochs")
+    g.add_argument("--qat-epochs", type=int, default=f.qat_epochs, help="quantization-aware epochs after them")
+    g.add_argument("--fast-batch-size", type=int, default=f.batch_size, help="images per step")
+    g.add_argument("--fast-lr", type=float, default=f.lr, help="peak learning rate of the float phase")
+    g.add_argument("--fast-height", type=int, default=f.height, help="input height")
+    g.add_argument("--fast-width", type=int, default=f.width, help="input width")
+    g.add_argument("--views", type=int, choices=[1, 2], default=f.views,
+                   help="2: every frame is also seen mirrored (one batch of two); the answer is the views' mean "
+                        "and the gap head reads both")
+    g.add_argument("--gap-loss", choices=["rank", "nll"], default=f.gap_loss, help="the gap head's loss")
+    g.add_argument("--gap-weight", type=float, default=f.gap_weight,
+                   help="weight of the gap head's loss on the trunk (0: the trunk ignores it)")
+    g.add_argument("--workers", type=int, default=f.workers, help="processes rendering the training images")
+    g.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (both models)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    out = Path(args.out)
+    try:
+        stages = tuple(x.strip() for x in args.stages.split(",") if x.strip())
+        bad = set(stages) - set(STAGES)
+        if bad or not stages:
+            raise ValueError(f"unknown stage(s) {sorted(bad)}; stages: {', '.join(STAGES)}")
+        slow_cfg = TrainConfig(out=str(out / "slow"), n_train=args.slow_n_train, n_val=args.slow_n_val,
+                               epochs=args.slow_epochs, batch_size=args.slow_batch_size, lr=args.slow_lr,
+                               height=args.slow_height, width=args.slow_width, seed=args.seed, threads=args.threads,
+                               checkpoint_every=args.checkpoint_every)
+        fast_cfg = DistillConfig(out=str(out / "fast"), n_train=args.fast_n_train, n_val=args.fast_n_val,
+                                 epochs=args.fast_epochs, qat_epochs=args.qat_epochs,
+                                 batch_size=args.fast_batch_size, lr=args.fast_lr, height=args.fast_height,
+                                 width=args.fast_width, views=args.views, gap_loss=args.gap_loss,
+                                 gap_weight=args.gap_weight,
+                                 seed=args.seed, threads=args.threads, workers=args.workers,
+                                 checkpoint_every=args.checkpoint_every)
+        if args.slow_from is not None and not (args.slow_from / "model_card.json").is_file():
+            raise FileNotFoundError(f"--slow-from: {args.slow_from}/model_card.json not found")
+        if args.n_test < 10:
+            raise ValueError("--n-test must be >= 10")
+        card = run(out, slow_cfg, fast_cfg, slow_from=args.slow_from, n_test=args.n_test, seed=args.seed,
+                   threads=args.threads, stages=stages, quiet=args.quiet)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"edgecloud-train: error: {exc}", file=sys.stderr)
+        return 2
+    if card is None:
+        print(f"stopped before the end; run the same command again to continue ({out})", file=sys.stderr)
+        return 0
+    ev = card.get("evaluation", {}).get("models", {})
+    for kind in ("slow", "fast"):
+        if kind in ev:
+            print(f"{kind}: test MSE (normalized) {ev[kind]['all']['mse_normalized']:.5f}")
+    print(f"models, card and calibration in {out / 'assets'}; install with: edgecloud-perception install "
+          f"--from {out / 'assets'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

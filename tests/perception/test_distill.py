@@ -1,0 +1,135 @@
+"""The fast tier's network and its training: int8 round trip, resumable distillation, the whole protocol."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from perception.distill import DistillConfig, distill, gap_loss_fn
+from perception.fast_tier import FastTierNet, convert_fast_tier, load_fast_tier, prepare_qat
+from perception.models import build_slow
+from perception.pipeline import main as train_main
+from perception.pipeline import run
+from perception.predictor import Predictor
+from perception.preprocess import Preprocessor
+from perception.train import TrainConfig
+from selector import Calibration
+
+pytestmark = pytest.mark.model
+
+
+@pytest.mark.parametrize("views", [1, 2])
+def test_the_int8_fast_tier_round_trips_through_its_state_dict(tmp_path, views):
+    torch.manual_seed(0)
+    m = prepare_qat(FastTierNet(hidden=16, views=views))
+    x = torch.randn(8, 3, 36, 64)
+    m.train()
+    m(x).sum().backward()  # a training step's forward and backward work with fake quantization
+    m.eval()
+    with torch.no_grad():
+        m(x)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # the quantization deprecations are filtered, no others
+        int8 = convert_fast_tier(m)
+        torch.save(int8.state_dict(), tmp_path / "f.pt")
+        back = load_fast_tier(tmp_path / "f.pt", hidden=16, views=views)
+    with torch.inference_mode():
+        a, b = int8(x), back(x)
+    assert a.shape == (8, 3)
+    torch.testing.assert_close(a, b)
+    # the heads stay in float: the answer is not on an int8 grid
+    assert isinstance(back.head, torch.nn.Linear) and isinstance(back.gap_head[0], torch.nn.Linear)
+
+
+def test_two_views_answer_the_mean_of_a_frame_and_its_mirror():
+    torch.manual_seed(0)
+    m = FastTierNet(hidden=8, views=2).eval()
+    x = torch.randn(3, 3, 36, 64)
+    with torch.no_grad():
+        y, _ = m.both(x)
+        f = m.features(torch.cat([x, torch.flip(x, dims=[3])]))
+        yy = m.head(f)
+    torch.testing.assert_close(y, 0.5 * (yy[:3] - yy[3:]))
+
+
+def test_the_gap_losses_prefer_a_score_that_orders_the_gaps():
+    e = torch.tensor([1e-5, 1e-4, 1e-3, 1e-2])
+    good, bad = torch.log(e), -torch.log(e)
+    for kind in ("rank", "nll"):
+        assert gap_loss_fn(kind, good, e, 0.25) < gap_loss_fn(kind, bad, e, 0.25)
+    # the NLL's minimum is at s = log e, and it is 0 there
+    assert gap_loss_fn("nll", torch.log(e), e, 0.25).item() == pytest.approx(0.0, abs=1e-3)
+
+
+def _teacher(tmp_path):
+    torch.manual_seed(0)
+    path = tmp_path / "teacher.pt"
+    torch.save(build_slow().state_dict(), path)
+    return path, Preprocessor(32, 48)
+
+
+def _cfg(tmp_path, name, **kw):
+    base = dict(out=str(tmp_path / name), n_train=96, n_val=32, val_start=0, epochs=1, qat_epochs=1, batch_size=32,
+                height=24, width=40, hidden=8, warmup_steps=1, checkpoint_every=2, workers=1, threads=1)
+    return DistillConfig(**(base | kw))
+
+
+def test_distillation_resumes_to_the_same_weights(tmp_path):
+    teacher, pre = _teacher(tmp_path)
+    full = distill(_cfg(tmp_path, "full"), teacher, pre, quiet=True)
+    assert full is not None and [h["phase"] for h in full["history"]] == ["float", "qat"]
+    assert {"mse_to_slow", "score_spearman", "score_headroom"} <= set(full["val_int8"])
+    cfg = _cfg(tmp_path, "split")
+    assert distill(cfg, teacher, pre, quiet=True, max_steps=4) is None  # stops in the QAT phase
+    assert torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)["phase"] == "qat"
+    resumed = distill(cfg, teacher, pre, quiet=True, resume=True)
+    assert resumed is not None
+    a = torch.load(tmp_path / "full" / "fast_tier_int8.pt", weights_only=True)
+    b = torch.load(tmp_path / "split" / "fast_tier_int8.pt", weights_only=True)
+    for k, v in a.items():
+        if isinstance(v, torch.Tensor) and v.is_floating_point():
+            torch.testing.assert_close(v, b[k], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="another configuration"):
+        distill(_cfg(tmp_path, "split", lr=1e-4), teacher, pre, quiet=True, resume=True)
+    with pytest.raises(ValueError, match="gap_loss"):
+        _cfg(tmp_path, "x", gap_loss="mse")
+
+
+def test_the_protocol_runs_end_to_end_and_records_where_every_image_went(tmp_path):
+    slow = TrainConfig(out=str(tmp_path / "run" / "slow"), n_train=64, n_val=16, n_test=16, epochs=1,
+                       batch_size=32, height=32, width=48, warmup_steps=1, checkpoint_every=10, threads=1)
+    card = run(tmp_path / "run", slow, _cfg(tmp_path, "run/fast", val_start=16), calibration=("calibration", 48, 64),
+               n_test=32, threads=1, quiet=True)
+    assert card is not None
+    assets = tmp_path / "run" / "assets"
+    assert {m["architecture"] for m in card["models"].values()} == {"resnet18", "fast_tier"}
+    roles = {r["role"]: r for r in card["data"]}
+    assert roles["selector.calibration"] == {**roles["selector.calibration"], "split": "calibration", "start": 48,
+                                             "n": 64}
+    cal = Calibration.load(assets / "selector_calibration.json")
+    fast = Predictor.load("fast", assets=assets)
+    assert cal.table.feature == "score:gap_head" and cal.table.source == fast.identity
+    assert fast.score_names == ("gap_head",) and fast.preprocessor.height == 24
+    [p] = fast.predict([np.zeros((200, 360, 3), np.uint8)])
+    assert set(p.scores) == {"gap_head"}
+    assert card["evaluation"]["n"] == 32 and "fast+mirror" in card["benchmark"]["models"]
+    # run again: every stage is found done, nothing is retrained
+    before = (tmp_path / "run" / "fast" / "fast_tier_int8.pt").stat().st_mtime_ns
+    again = run(tmp_path / "run", slow, _cfg(tmp_path, "run/fast", val_start=16), calibration=("calibration", 48, 64),
+                n_test=32, threads=1, quiet=True, stages=("slow", "fast", "assets"))
+    assert again is not None and len(again["runs"]) == 2
+    assert (tmp_path / "run" / "fast" / "fast_tier_int8.pt").stat().st_mtime_ns == before
+    json.dumps(again, allow_nan=False)
+
+
+def test_the_command_refuses_bad_arguments(tmp_path, capsys):
+    assert train_main(["--out", str(tmp_path / "x"), "--slow-epochs", "0"]) == 2
+    assert "epochs must be >= 1" in capsys.readouterr().err
+    assert train_main(["--out", str(tmp_path / "x"), "--stages", "slow,paint"]) == 2
+    assert "unknown stage" in capsys.readouterr().err
+    assert train_main(["--out", str(tmp_path / "x"), "--slow-from", str(tmp_path / "nowhere")]) == 2
+    assert "model_card.json not found" in capsys.readouterr().err
