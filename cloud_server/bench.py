@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from edge_client.demo import free_port, service, wait_ready
+from serving.local import free_port, service, wait_ready
 
 __all__ = ["main"]
 

@@ -221,9 +221,10 @@ class EdgeService:
         policy = self.policy(o.policy or s.policy, o.estimator or s.estimator, share)
         weights = RewardWeights.from_lambda(o.lam if o.lam is not None else s.lam)
         c_slow = self.c_slow()
-        decision = policy.decide(fp.vector, c_slow, weights, scores=fp.scores)
+        decision = policy.decide(fp.vector, c_slow, weights, scores=fp.scores or None)
         t2 = time.perf_counter()
-        fast = _pred(fp.d_m, fp.theta_deg, *fp.normalized, getattr(fp, "scores", None))
+        d_n, th_n = fp.normalized
+        fast = _pred(fp.d_m, fp.theta_deg, d_n, th_n, fp.scores)
         slow, used, model = None, fast, "fast"
         degraded, reason = False, None
         cloud_ms = 0.0
