@@ -232,8 +232,7 @@ def score_route(sc: RoverScenario, res: RouteResult, eps: float, weights: Reward
         run = score_actions(name, a, fast_rows, slow_rows, Costs(float(c_fast.mean()), float(c_slow.mean())), w,
                             c_slow=c_slow, loss_fast=lf, loss_slow=loss_slow)
         safe = ~meets
-        compute = float(np.where(use_slow, c_fast + c_slow, c_fast).sum()) if name != "slow" else float(
-            (c_fast + c_slow).sum())
+        compute = float(np.where(use_slow, c_fast + c_slow, c_fast).sum())
         res.summary[name] = {
             "steps": len(a), "slow_calls": int(a.sum()), "slow_share": float(a.mean()) if len(a) else 0.0,
             "collisions_vs_slow": int((safe & slow_meets).sum()), "collisions_vs_ground_truth": int((safe & gt).sum()),

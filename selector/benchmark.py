@@ -73,7 +73,10 @@ def score_actions(
     loss_slow: ArrayLike | None = None,
 ) -> PolicyRun:
     """Eq. 1 per step for given actions. Precomputed ``loss_fast``/``loss_slow`` skip the loss pass."""
-    a = np.asarray(actions, dtype=np.int8).reshape(-1)
+    raw = np.asarray(actions).reshape(-1)
+    if raw.size and not np.isin(raw, (0, 1)).all():  # before the cast, which would truncate 0.7 to 0
+        raise ConfigError("actions must be 0 (fast) or 1 (slow)")
+    a = raw.astype(np.int8)
     if loss_fast is None or loss_slow is None:
         loss_fast, loss_slow = stream_losses(y_fast, y_slow, y_true=y_true, reference=reference)
     lf = np.asarray(loss_fast, dtype=float).reshape(-1)

@@ -53,6 +53,8 @@ class CostSnapshot:
     reachable: bool
     consecutive_failures: int
     last_failure: str | None
+    #: seconds since the last failure (``None`` when there has been none since the last success)
+    last_failure_age_s: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -64,6 +66,7 @@ class CostSnapshot:
             "reachable": self.reachable,
             "consecutive_failures": self.consecutive_failures,
             "last_failure": self.last_failure,
+            "last_failure_age_s": self.last_failure_age_s,
         }
 
 
@@ -107,6 +110,7 @@ class CostTracker:
         self._last_sample_at: float | None = None
         self._failures = 0
         self._last_failure: str | None = None
+        self._last_failure_at: float | None = None
 
     def observe(self, latency: float, *, now: float) -> None:
         """Feed the measured duration of one successful slow call (or probe)."""
@@ -120,11 +124,13 @@ class CostTracker:
         self._last_sample_at = float(now)
         self._failures = 0
         self._last_failure = None
+        self._last_failure_at = None
 
     def record_failure(self, *, now: float, reason: str = "") -> None:
-        """A slow call or probe failed (refused, timed out, 5xx, bad body)."""
+        """A slow call or probe failed (refused, timed out, 5xx, bad body) at ``now``."""
         self._failures += 1
         self._last_failure = reason or "failure"
+        self._last_failure_at = float(now)
 
     @property
     def reachable(self) -> bool:
@@ -162,4 +168,5 @@ class CostTracker:
             reachable=self.reachable,
             consecutive_failures=self._failures,
             last_failure=self._last_failure,
+            last_failure_age_s=None if self._last_failure_at is None else max(0.0, float(now) - self._last_failure_at),
         )

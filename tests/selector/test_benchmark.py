@@ -216,3 +216,10 @@ def test_lr_selector_close_to_oracle_on_the_paper_setting():
     assert h.best_baseline == "slow"
     assert h.improvement_over_best_baseline > 0.03
     assert 0 <= h.gap_to_oracle < 0.01
+
+
+@pytest.mark.parametrize("actions", [[0, 0.7, 1], [0, 2, 1], [-1, 0, 1]])
+def test_score_actions_refuses_actions_other_than_0_and_1(actions):
+    y = np.zeros((3, 2))
+    with pytest.raises(ConfigError, match="actions must be 0"):
+        score_actions("p", actions, y, y, Costs(0.0, 1.0), RewardWeights(1.0, 1.0))

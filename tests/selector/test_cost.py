@@ -88,12 +88,14 @@ def test_unreachable_after_consecutive_failures_and_recovery():
     assert not t.reachable and t.estimate(now=3.0) == math.inf
     snap = t.snapshot(now=3.0)
     assert snap.consecutive_failures == 3 and snap.last_failure == "connection refused" and not snap.reachable
+    assert t.snapshot(now=3.75).last_failure_age_s == pytest.approx(0.75)  # the time of the failure is kept
     t.record_failure(now=4.0)
     assert t.estimate(now=4.0) == math.inf and t.snapshot(4.0).last_failure == "failure"
     # the next successful sample recovers, and the EWMA continues from where it was
     t.observe(0.4, now=5.0)
     assert t.reachable and t.estimate(now=5.0) == pytest.approx(0.5 * 0.4 + 0.5 * 0.2)
     assert t.snapshot(5.0).consecutive_failures == 0 and t.snapshot(5.0).last_failure is None
+    assert t.snapshot(5.0).last_failure_age_s is None
 
 
 def test_failures_must_be_consecutive():
@@ -116,7 +118,7 @@ def test_snapshot_is_json_serializable():
     empty = t.snapshot(now=0.0).to_dict()
     assert json.loads(json.dumps(empty, allow_nan=False)) == {
         "c_slow": None, "mode": "quantile", "n_samples": 0, "age_s": None, "stale": True, "reachable": True,
-        "consecutive_failures": 0, "last_failure": None,
+        "consecutive_failures": 0, "last_failure": None, "last_failure_age_s": None,
     }
     t.observe(0.25, now=10.0)
     snap = t.snapshot(now=10.5)
@@ -126,6 +128,7 @@ def test_snapshot_is_json_serializable():
     t.record_failure(now=11.0, reason="5xx")
     d = json.loads(json.dumps(t.snapshot(now=12.0).to_dict(), allow_nan=False))
     assert d["c_slow"] is None and d["reachable"] is False and d["last_failure"] == "5xx" and d["stale"] is True
+    assert d["last_failure_age_s"] == 1.0
 
 
 @pytest.mark.parametrize(
