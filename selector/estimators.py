@@ -14,6 +14,7 @@ The estimators never see the slow output at decision time; the decision itself l
 
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
@@ -333,6 +334,69 @@ def _merge_adjacent(vals: list[float], wts: list[float], sizes: list[int], i: in
     del vals[i + 1], wts[i + 1], sizes[i + 1]
 
 
+def _merge_blocks(vals: list[float], wts: list[float], sizes: list[int], min_count: int,
+                  n_bins: int) -> tuple[list[float], list[float], list[int]]:
+    """Merge adjacent blocks of an isotonic fit until each holds ``min_count`` and there are ``n_bins`` at most.
+
+    First, from the left, every under-filled block is merged with the neighbour whose value is closer (again
+    until it is filled); then, while there are too many blocks, the adjacent pair with the closest values
+    (the leftmost such pair on ties). Merging adjacent blocks keeps the fit monotone. ``O(B log B)`` for
+    ``B`` blocks: one pass with a stack, then a heap of adjacent differences over a linked list.
+    """
+    n = len(vals)
+    # pass 1: the leftmost under-filled block is always the one being built; everything on the stack is full
+    sv: list[float] = []
+    sw: list[float] = []
+    ss: list[int] = []
+    j = 0
+    while j < n:
+        v, w, z = vals[j], wts[j], sizes[j]
+        j += 1
+        while w < min_count and (sv or j < n):
+            if j >= n or (sv and abs(v - sv[-1]) <= abs(vals[j] - v)):
+                v2, w2, z2 = sv.pop(), sw.pop(), ss.pop()
+                wt = w2 + w
+                v, w, z = (v2 * w2 + v * w) / wt if wt > 0 else 0.0, wt, z2 + z
+            else:
+                wt = w + wts[j]
+                v, w, z = (v * w + vals[j] * wts[j]) / wt if wt > 0 else 0.0, wt, z + sizes[j]
+                j += 1
+        sv.append(v)
+        sw.append(w)
+        ss.append(z)
+    m = len(sv)
+    if m <= n_bins:
+        return sv, sw, ss
+    # pass 2: closest adjacent values first; entries of the heap go stale when a neighbour merges
+    nxt = list(range(1, m)) + [-1]
+    prv = list(range(-1, m - 1))
+    alive = [True] * m
+    version = [0] * m
+    heap = [(abs(sv[i + 1] - sv[i]), i, 0, 0) for i in range(m - 1)]
+    heapq.heapify(heap)
+    count = m
+    while count > n_bins and heap:
+        _, i, vi, vk = heapq.heappop(heap)
+        k = nxt[i] if alive[i] else -1
+        if k < 0 or version[i] != vi or version[k] != vk:
+            continue
+        wt = sw[i] + sw[k]
+        sv[i] = (sv[i] * sw[i] + sv[k] * sw[k]) / wt if wt > 0 else 0.0
+        sw[i], ss[i] = wt, ss[i] + ss[k]
+        alive[k] = False
+        version[i] += 1
+        nxt[i] = nxt[k]
+        if nxt[k] >= 0:
+            prv[nxt[k]] = i
+        count -= 1
+        for a in (prv[i], i):
+            b = nxt[a] if a >= 0 else -1
+            if a >= 0 and b >= 0:
+                heapq.heappush(heap, (abs(sv[b] - sv[a]), a, version[a], version[b]))
+    keep = [i for i in range(m) if alive[i]]
+    return [sv[i] for i in keep], [sw[i] for i in keep], [ss[i] for i in keep]
+
+
 def fit_gap_table(
     feature_values: ArrayLike,
     gaps: ArrayLike,
@@ -419,20 +483,7 @@ def fit_gap_table(
     if not increasing:
         vals = [-v for v in vals]
     # sizes count unique feature values per block; block k starts at unique value sum(sizes[:k]).
-    while len(vals) > 1:
-        small = [i for i, w in enumerate(wts) if w < min_count]
-        if small:
-            i = small[0]
-        elif len(vals) > n_bins:
-            i = int(np.argmin(np.abs(np.diff(vals))))
-            _merge_adjacent(vals, wts, sizes, i)
-            continue
-        else:
-            break
-        # merge the under-filled block with the neighbour whose value is closer
-        if i == len(vals) - 1 or (i > 0 and abs(vals[i] - vals[i - 1]) <= abs(vals[i + 1] - vals[i])):
-            i -= 1
-        _merge_adjacent(vals, wts, sizes, i)
+    vals, wts, sizes = _merge_blocks(vals, wts, sizes, min_count, n_bins)
     bounds = np.cumsum(sizes)[:-1]  # index of the first unique value of each block after the first
     iso_cuts = [float(0.5 * (ux[b - 1] + ux[b])) for b in bounds]
     return GapTable(feature, tuple(iso_cuts), tuple(float(v) for v in vals),

@@ -423,3 +423,52 @@ def test_gap_table_json_round_trip(cuts, data, method, target, increasing, cente
     t = GapTable("sq_norm", tuple(cuts), tuple(values), tuple(counts), method, target, increasing, center)
     text = json.dumps(t.to_dict(), allow_nan=False)
     assert GapTable.from_dict(json.loads(text)) == t
+
+
+def _merge_reference(vals, wts, sizes, min_count, n_bins):
+    """The quadratic merge loop the table used before: the specification the fast one must match."""
+    vals, wts, sizes = list(vals), list(wts), list(sizes)
+
+    def merge(i):
+        wt = wts[i] + wts[i + 1]
+        vals[i] = (vals[i] * wts[i] + vals[i + 1] * wts[i + 1]) / wt if wt > 0 else 0.0
+        wts[i] = wt
+        sizes[i] += sizes[i + 1]
+        del vals[i + 1], wts[i + 1], sizes[i + 1]
+
+    while len(vals) > 1:
+        small = [i for i, w in enumerate(wts) if w < min_count]
+        if small:
+            i = small[0]
+        elif len(vals) > n_bins:
+            merge(int(np.argmin(np.abs(np.diff(vals)))))
+            continue
+        else:
+            break
+        if i == len(vals) - 1 or (i > 0 and abs(vals[i] - vals[i - 1]) <= abs(vals[i + 1] - vals[i])):
+            i -= 1
+        merge(i)
+    return vals, wts, sizes
+
+
+@HYP
+@given(data=st.data(), min_count=st.integers(1, 30), n_bins=st.integers(1, 12))
+def test_block_merging_matches_the_reference_loop(data, min_count, n_bins):
+    from selector.estimators import _merge_blocks
+
+    n = data.draw(st.integers(1, 60))
+    vals = sorted(data.draw(st.lists(st.sampled_from([0.0, 0.1, 0.2, 0.5, 1.0, 3.0]), min_size=n, max_size=n)))
+    wts = [float(w) for w in data.draw(st.lists(st.integers(1, 25), min_size=n, max_size=n))]
+    sizes = [1] * n
+    assert _merge_blocks(vals, wts, sizes, min_count, n_bins) == _merge_reference(vals, wts, sizes, min_count, n_bins)
+
+
+def test_isotonic_fit_of_many_blocks_matches_the_reference():
+    from selector.estimators import _merge_blocks, _pava
+
+    rng = np.random.default_rng(3)
+    x = np.sort(rng.random(20_000))
+    g = x + rng.normal(0, 0.05, x.size)
+    vals, wts, sizes = _pava(g, np.ones_like(g))
+    assert len(vals) > 1000  # many blocks: the case the quadratic loop was slow on
+    assert _merge_blocks(vals, wts, sizes, 50, 16) == _merge_reference(vals, wts, sizes, 50, 16)
