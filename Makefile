@@ -6,7 +6,10 @@ BIN := $(VENV)/bin
 EXTRAS ?= loadtest,rover,test
 PYTEST_ARGS ?= -m "not slow"
 
-.PHONY: install demo linreg taxinet rover test lint clean
+# Extra arguments of edgecloud-train for `make models` (for example --slow-from perception/assets).
+TRAIN_ARGS ?=
+
+.PHONY: install demo models linreg taxinet rover test lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +24,12 @@ install: $(VENV)/.installed-$(EXTRAS)
 ## demo: the main job on its embedded default: cloud and edge as local processes, a robot stream through them
 demo: install
 	$(BIN)/edgecloud-demo --json runs/demo/summary.json
+
+## models: the whole training protocol (slow model, fast tier, selector calibration, evaluation), resumable:
+## run it again after an interruption; then the result becomes the shipped models
+models: install
+	$(BIN)/edgecloud-train --out runs/models $(TRAIN_ARGS)
+	$(BIN)/edgecloud-perception install --from runs/models/assets
 
 ## linreg: the paper's linear-regression scenario (Sections 4.1 and 5.1)
 linreg: install

@@ -15,9 +15,9 @@ __all__ = ["DEFAULT_LAM", "EdgeSettings"]
 
 #: The edge's default lambda = beta / alpha (loss units per second of c_slow). The paper's beta (3e-4) makes
 #: every cloud call pay at the latencies measured here, so the selector would offload every frame; at this
-#: lambda it grades: with a c_slow of about 50 ms the threshold lies inside the fast tier's range of
-#: estimated gaps (see README, "The DNN scenario").
-DEFAULT_LAM = 0.02
+#: lambda it grades: with a c_slow of 25 to 50 ms (the cloud on this machine) the threshold (4e-4 to 7.5e-4)
+#: lies inside the range of the shipped table's expected gaps (1.4e-4 to 2.1e-3; see README, "The DNN scenario").
+DEFAULT_LAM = 0.015
 
 PolicyName = Literal["selector", "fast", "slow", "random"]
 EstimatorName = Literal["empirical", "dnn_bound", "lr_bound"]

@@ -89,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--lam", type=_positive(float), default=DEFAULT_LAM,
                    help="lambda = beta / alpha of the main runs (the edge's default)")
     r.add_argument("--alpha", type=_positive(float), default=1.0, help="weight on loss in Eq. 1")
-    r.add_argument("--sweep", default="1e-3,3e-3,1e-2,3e-2,1e-1",
+    r.add_argument("--sweep", default="5e-3,6e-3,7e-3,8e-3,1e-2,1.2e-2,1.5e-2,2e-2,3e-2,5e-2",
                    help="lambdas of the selector sweep (comma-separated; 'none' to skip)")
     r.add_argument("--sweep-estimator", default="empirical", help="the estimator of the sweep's selector")
     r.add_argument("--out", type=Path, default=Path("runs/loadtest"), help="folder for the report")

@@ -166,10 +166,12 @@ def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0) -> dic
     images, _ = generate("test", 16, seed=seed)
     preds = {k: Predictor.load(k, assets=assets) for k in ("slow", "fast")}
     xs = {k: p.preprocessor.batch(images) for k, p in preds.items()}
-    mirror = np.ascontiguousarray(np.concatenate([xs["fast"][:1], xs["fast"][:1, :, :, ::-1]]))
-    cases = {"slow": (preds["slow"], xs["slow"][:1]), "fast": (preds["fast"], xs["fast"][:1]),
-             "fast+mirror": (preds["fast"], mirror)}
-    res: dict[str, Any] = {"threads": threads, "repeats": repeats,
+    cases = {"slow": (preds["slow"], xs["slow"][:1]), "fast": (preds["fast"], xs["fast"][:1])}
+    views = preds["fast"].views
+    if views == 1:  # a fast tier that sees one view: what a mirror pass (a batch of two) would add
+        cases["fast+mirror"] = (preds["fast"], np.ascontiguousarray(
+            np.concatenate([xs["fast"][:1], xs["fast"][:1, :, :, ::-1]])))
+    res: dict[str, Any] = {"threads": threads, "repeats": repeats, "fast_views": views,
                            "input": {k: list(x.shape[1:]) for k, x in xs.items()}, "models": {}}
     for p, x in cases.values():
         for _ in range(5):
@@ -179,16 +181,23 @@ def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0) -> dic
             p.infer_tensor(xs[k][:8])
     lat: dict[str, list[float]] = {k: [] for k in cases}
     thr: dict[str, list[float]] = {k: [] for k in preds}
-    # interleave the models so that drift in the machine's load hits all alike
-    for _ in range(repeats):
+    # Blocks of `block` calls of one model, the models' blocks alternating: drift in the machine's load hits
+    # every model alike, and within a block a model runs warm, as it does where it is deployed (one model per
+    # machine), instead of after the other model has evicted it from the caches.
+    block = 10
+    for _ in range(max(1, repeats // block)):
         for k, (p, x) in cases.items():
-            t = time.perf_counter()
-            p.infer_tensor(x)
-            lat[k].append(time.perf_counter() - t)
+            p.infer_tensor(x)  # one unrecorded call: the block starts warm
+            for _ in range(block):
+                t = time.perf_counter()
+                p.infer_tensor(x)
+                lat[k].append(time.perf_counter() - t)
         for k, p in preds.items():
-            t = time.perf_counter()
             p.infer_tensor(xs[k][:8])
-            thr[k].append(8 / (time.perf_counter() - t))
+            for _ in range(max(1, block // 2)):
+                t = time.perf_counter()
+                p.infer_tensor(xs[k][:8])
+                thr[k].append(8 / (time.perf_counter() - t))
     for k in cases:
         a = np.array(lat[k]) * 1e3
         res["models"][k] = {"batch1_latency_ms_p50": float(np.median(a)),
@@ -198,8 +207,9 @@ def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0) -> dic
             res["models"][k]["batch8_images_per_s"] = float(np.median(thr[k]))
     slow, fast = res["models"]["slow"], res["models"]["fast"]
     res["fast_over_slow_latency"] = fast["batch1_latency_ms_p50"] / slow["batch1_latency_ms_p50"]
-    res["fast_mirror_over_slow_latency"] = (res["models"]["fast+mirror"]["batch1_latency_ms_p50"]
-                                            / slow["batch1_latency_ms_p50"])
+    if "fast+mirror" in res["models"]:
+        res["fast_mirror_over_slow_latency"] = (res["models"]["fast+mirror"]["batch1_latency_ms_p50"]
+                                                / slow["batch1_latency_ms_p50"])
     res["fast_over_slow_throughput"] = fast["batch8_images_per_s"] / slow["batch8_images_per_s"]
     res["fast_faster_by"] = 1 - res["fast_over_slow_latency"]
     return res
@@ -225,14 +235,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
     res = bench_models(_assets(args.assets), args.threads, args.repeats)
     res["renderer"] = rend
     print(f"models ({', '.join(f'{k} {v[1]}x{v[2]}' for k, v in res['input'].items())}), {res['threads']} threads, "
-          f"{res['repeats']} interleaved repeats:")
+          f"{res['repeats']} calls each, in alternating blocks of 10:")
     print(f"{'model':<12} {'batch-1 p50 (ms)':>17} {'p90 (ms)':>9} {'batch-8 (img/s)':>16}")
     for k, m in res["models"].items():
         b8 = f"{m['batch8_images_per_s']:>16.1f}" if "batch8_images_per_s" in m else f"{'':>16}"
         print(f"{k:<12} {m['batch1_latency_ms_p50']:>17.2f} {m['batch1_latency_ms_p90']:>9.2f} {b8}")
+    views = ("its two views (the frame and its mirror image, one batch of two) and both heads included"
+             if res["fast_views"] == 2 else
+             f"one view; with a mirror pass x{res.get('fast_mirror_over_slow_latency', float('nan')):.2f}")
     print(f"fast / slow: latency x{res['fast_over_slow_latency']:.2f} ({100 * res['fast_faster_by']:.1f}% faster; "
-          f"paper: 47.21%), with the mirror pass x{res['fast_mirror_over_slow_latency']:.2f}; "
-          f"throughput x{res['fast_over_slow_throughput']:.2f}")
+          f"paper: 47.21%; {views}); throughput x{res['fast_over_slow_throughput']:.2f}")
     _write_json(res, args.json)
     if args.record:
         _update_card(_assets(args.assets), "benchmark", res)
@@ -271,8 +283,8 @@ def _ptq_twin(assets: Path, threads: int) -> Any:
 
     slow = Predictor.load("slow", assets=assets, threads=threads)
     images, _ = generate("train", 512, seed=0)
-    model = build_ptq_twin(slow.model.state_dict(), torch.from_numpy(slow.preprocessor.batch(images)))
-    return Predictor(model, slow.preprocessor, "fast", identity="ptq-twin-of-" + str(slow.identity))
+    model = build_ptq_twin(slow.eager.state_dict(), torch.from_numpy(slow.preprocessor.batch(images)))
+    return Predictor(model, slow.preprocessor, "fast", identity="ptq-twin-of-" + str(slow.identity), trace=True)
 
 
 def cmd_gap_analysis(args: argparse.Namespace) -> int:
@@ -286,7 +298,10 @@ def cmd_gap_analysis(args: argparse.Namespace) -> int:
                                                                                       threads=args.threads)
     print(f"rendering {args.n} {args.split}-split images from {args.start} and running both tiers ...",
           file=sys.stderr)
-    pairs = paired_outputs(fast, slow, args.split, args.start, args.n, seed=args.seed, mirror=not args.no_mirror)
+    # a fast tier with two views already answers with the mean of the frame and its mirror image: a mirror
+    # pass would see the same two views and agree with it exactly
+    mirror = not args.no_mirror and fast.views == 1
+    pairs = paired_outputs(fast, slow, args.split, args.start, args.n, seed=args.seed, mirror=mirror)
     res = analyze(pairs)
     res |= {"split": args.split, "start": args.start, "seed": args.seed, "fast": fast.identity, "slow": slow.identity}
     print(format_analysis(res, title=f"fast {fast.identity} vs slow {slow.identity} on {args.split} images "
@@ -333,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="fast vs slow latency and throughput, and renderer speed", formatter_class=fmt)
     b.add_argument("--assets", help=ASSETS_HELP)
     b.add_argument("--threads", type=int, default=2, help="torch threads (the same for both models)")
-    b.add_argument("--repeats", type=int, default=50, help="timed repetitions per measurement")
+    b.add_argument("--repeats", type=int, default=100, help="timed batch-1 calls per model (in blocks of 10)")
     b.add_argument("--render-n", type=int, default=256, help="images for the renderer benchmark")
     b.add_argument("--json", help="write the figures to this file")
     b.add_argument("--record", action="store_true", help="also store them in the model card")

@@ -44,7 +44,7 @@ from perception.dataset import _CHUNK, render_resized
 from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 from perception.preprocess import Preprocessor
 
-__all__ = ["DistillConfig", "distill", "distillation_set", "gap_loss_fn"]
+__all__ = ["DistillConfig", "distill", "distillation_set", "gap_loss_fn", "validate_fast_tier"]
 
 
 @dataclass(frozen=True)
@@ -180,6 +180,16 @@ def _val_figures(out: NDArray[np.float32], data: dict[str, NDArray[Any]]) -> dic
     e = np.square(y - data["y_slow"]).sum(axis=1)
     return {"mse_to_slow": float(e.mean()), "mse_to_true": float(np.square(y - data["y_true"]).sum(axis=1).mean()),
             "score_spearman": spearman(s, e), "score_headroom": headroom_recovered(s, e)}
+
+
+def validate_fast_tier(weights: str | Path, data_val: str | Path, cfg: DistillConfig) -> dict[str, float]:
+    """The int8 fast tier's figures on its cached validation images, computed by the current code."""
+    from perception.fast_tier import load_fast_tier
+
+    with np.load(data_val, allow_pickle=False) as z:
+        val = {k: z[k] for k in z.files if k != "meta"}
+    model = load_fast_tier(weights, hidden=cfg.hidden, views=cfg.views)
+    return _val_figures(_outputs(model, val["x"], Preprocessor(cfg.height, cfg.width)), val)
 
 
 def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preprocessor, *, resume: bool = False,

@@ -73,12 +73,15 @@ class FastTierNet(nn.Module):
         self.hidden = hidden
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        """The pooled 512-d trunk features, in float."""
+        """The pooled 512-d trunk features, in float.
+
+        The trunk's output is dequantized *before* the average pooling: a quantized average would be rounded
+        back onto the int8 grid of its input, which quantization-aware training (averaging fake-quantized
+        values in float) never sees, and the gap head reads fine differences between these features."""
         x = self.quant(x)
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
-        x = torch.flatten(self.avgpool(x), 1)
-        return self.dequant(x)
+        x = self.dequant(self.layer4(self.layer3(self.layer2(self.layer1(x)))))
+        return torch.flatten(self.avgpool(x), 1)
 
     def both(self, x: torch.Tensor, *, detach_gap: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """The answer ``(n, 2)`` and the gap score ``(n,)``; ``detach_gap`` keeps the score's gradient out of

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from selector import squared_l2
-from selector.ranking import offload_curve, rank_report
+from selector.ranking import offload_curve, rank_report, spearman
 
 __all__ = ["SHARES", "analyze", "candidate_scores", "format_analysis"]
 
@@ -83,6 +83,8 @@ def analyze(pairs: dict[str, NDArray[Any]]) -> dict[str, Any]:
                   "loss_slow": float(np.mean(squared_l2(ys[m], yt[m])))}
         if "score:gap_head" in pairs:
             per[c]["gap_head_mean"] = float(np.mean(pairs["score:gap_head"][m]))
+            if m.sum() >= 2:  # does the score still rank within one condition?
+                per[c]["gap_head_spearman"] = spearman(pairs["score:gap_head"][m], gains["lemma1"][m])
     res["per_condition"] = per
     return res
 
@@ -107,10 +109,11 @@ def format_analysis(res: dict[str, Any], *, title: str) -> str:
             lines.append(f"{name:<12} {r['spearman']:>9.3f} {r['apgr']:>7.3f} {r['headroom_recovered']:>9.3f} "
                          f"{r['ause']:>7.3f} {pg}  {cost}")
     lines.append(f"\n{'condition':<11} {'n':>6} {'mean gap (L1)':>14} {'mean gain (T1)':>15} {'loss fast':>10} "
-                 f"{'loss slow':>10}")
+                 f"{'loss slow':>10} {'gap head Spearman (L1) within':>30}")
     for c, r in res["per_condition"].items():
+        sp = f"{r['gap_head_spearman']:>30.3f}" if "gap_head_spearman" in r else f"{'':>30}"
         lines.append(f"{c:<11} {r['n']:>6} {r['lemma1_mean']:>14.3e} {r['theorem1_mean']:>15.3e} "
-                     f"{r['loss_fast']:>10.3e} {r['loss_slow']:>10.3e}")
+                     f"{r['loss_fast']:>10.3e} {r['loss_slow']:>10.3e} {sp}")
     lines.append("\nheadroom = (APGR_score - 0.5) / (APGR_ideal - 0.5); AUSE 0 is the ideal order; PGR@x: share of "
                  "the total gap removed by offloading that share of frames")
     return "\n".join(lines)

@@ -149,7 +149,13 @@ def run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from:
                  "preprocess": fast_record["preprocess"], "identity": weights_identity(assets / FAST_WEIGHTS_NAME),
                  "training": fast_record},
     }
-    card["data"] = data_roles(slow_record, DistillConfig(**fast_record["config"]), calibration, n_test, seed)
+    fast_cfg_done = DistillConfig(**fast_record["config"])
+    card["data"] = data_roles(slow_record, fast_cfg_done, calibration, n_test, seed)
+    from perception.distill import validate_fast_tier
+
+    # the training record's figures are those of the code that trained it; these are the current code's
+    card["models"]["fast"]["validation"] = validate_fast_tier(assets / FAST_WEIGHTS_NAME, fast_dir / "data_val.npz",
+                                                              fast_cfg_done)
     card_path.write_text(json.dumps(card, indent=2, allow_nan=False) + "\n")
 
     from perception.predictor import Predictor
@@ -257,8 +263,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"edgecloud-train: error: {exc}", file=sys.stderr)
         return 2
     if card is None:
-        print(f"stopped before the end; run the same command again to continue ({out})", file=sys.stderr)
-        return 0
+        print(f"stopped before the end (a stage was left out or stopped); run it again to continue ({out})",
+              file=sys.stderr)
+        return 1
     ev = card.get("evaluation", {}).get("models", {})
     for kind in ("slow", "fast"):
         if kind in ev:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +27,7 @@ from perception.models import MODEL_CARD, ModelCard, load_fast, load_slow, weigh
 from perception.preprocess import Preprocessor
 from perception.runway import D_NORM, LABEL_BOX, THETA_NORM
 
-__all__ = ["Prediction", "Predictor", "StageTimings", "load_model"]
+__all__ = ["Prediction", "Predictor", "StageTimings", "load_model", "trace_for_serving"]
 
 ModelKind = Literal["fast", "slow"]
 ImageInput = bytes | Image.Image | NDArray[np.uint8]
@@ -75,6 +76,23 @@ class Prediction:
                 "normalized": {"d": d, "theta": th}, "scores": dict(self.scores), "timings": self.timings.to_dict()}
 
 
+# torch.jit still works in this torch but warns that it is deprecated; the int8 model's quantization scale and
+# zero point become constants of the trace, which is what they are. Exactly these warnings are silenced.
+_TRACE_WARNINGS = (
+    (FutureWarning, r"`torch\.jit\.(trace|trace_method|freeze)` is deprecated"),
+    (torch.jit.TracerWarning, r"Converting a tensor to a Python (float|integer) might cause the trace"),
+)
+
+
+def trace_for_serving(model: nn.Module, example: torch.Tensor) -> torch.jit.ScriptModule:
+    """The model traced and frozen with TorchScript: the same kernels without Python between them, which at
+    the fast tier's small inputs is most of its latency. Exact for every batch size (checked in the tests)."""
+    with warnings.catch_warnings(), torch.inference_mode():
+        for category, pattern in _TRACE_WARNINGS:
+            warnings.filterwarnings("ignore", message=pattern, category=category)
+        return torch.jit.freeze(torch.jit.trace(model.eval(), example))
+
+
 def load_model(kind: str, folder: Path, card: ModelCard) -> tuple[nn.Module, Preprocessor, tuple[str, ...], str]:
     """The model of tier ``kind`` described by the card: module, preprocessing, score names, identity."""
     entry = card.model(kind)
@@ -108,8 +126,14 @@ class Predictor:
     """
 
     def __init__(self, model: nn.Module, preprocessor: Preprocessor, kind: ModelKind, *, threads: int | None = None,
-                 score_names: Sequence[str] = (), identity: str | None = None, clip: bool = True):
-        self.model = model.eval()
+                 score_names: Sequence[str] = (), identity: str | None = None, clip: bool = True,
+                 trace: bool = False):
+        #: the module as built (attributes, submodules); ``model`` is what runs, traced when ``trace``
+        self.eager = model.eval()
+        example = torch.zeros(1, 3, preprocessor.height, preprocessor.width)
+        self.model: nn.Module = trace_for_serving(self.eager, example) if trace else self.eager
+        #: how many views of a frame the model takes (2: the frame and its mirror image)
+        self.views = int(getattr(model, "views", 1))
         #: answers are clipped to the label box (no pose outside it is ever generated), which is what makes
         #: the selector's M a physical bound on the loss gap
         self.clip = clip
@@ -125,13 +149,17 @@ class Predictor:
         self._lock = threading.Lock()
 
     @classmethod
-    def load(cls, kind: ModelKind, *, assets: str | Path | None = None, threads: int | None = None) -> Predictor:
-        """The shipped model ``kind`` with the preprocessing recorded in its model card."""
+    def load(cls, kind: ModelKind, *, assets: str | Path | None = None, threads: int | None = None,
+             trace: bool = True) -> Predictor:
+        """The shipped model ``kind`` with the preprocessing recorded in its model card, traced for serving
+        (``trace=False`` keeps the eager module)."""
         if kind not in ("fast", "slow"):
             raise ArtifactError(f"unknown model kind {kind!r} (fast or slow)")
         folder = Path(assets) if assets is not None else MODEL_CARD.parent
         model, pre, scores, identity = load_model(kind, folder, ModelCard.load(folder / MODEL_CARD.name))
-        return cls(model, pre, kind, threads=threads, score_names=scores, identity=identity)
+        if threads is not None:
+            torch.set_num_threads(threads)
+        return cls(model, pre, kind, score_names=scores, identity=identity, trace=trace)
 
     def warmup(self, n: int = 3) -> None:
         x = np.zeros((self.preprocessor.height, self.preprocessor.width, 3), dtype=np.uint8)

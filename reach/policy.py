@@ -25,6 +25,8 @@ from numpy.typing import ArrayLike, NDArray
 from reach.sets import BoxTube
 from reach.unsafe import Unsafe
 from selector import make_policy
+from selector.estimators import LossGapEstimator
+from selector.features import Scores
 
 __all__ = ["BloatedReachGap", "TubeCodec", "nav_loss", "reach_policies"]
 
@@ -85,9 +87,15 @@ class BloatedReachGap:
     def mu(self) -> float:
         return 1.0 / (1.0 - self.eps)
 
-    def estimate(self, y_fast: ArrayLike) -> Any:
+    def estimate(self, y_fast: ArrayLike, scores: Scores | None = None) -> Any:
+        """``inf`` where the bloated fast set meets ``U``, else ``0`` (``scores`` are not used)."""
         g = nav_loss(y_fast, self.unsafe, self.codec, mu=self.mu)
         return float(g[0]) if np.ndim(y_fast) == 1 else g
+
+    def score(self, y_fast: ArrayLike, scores: Scores | None = None) -> tuple[str, Any]:
+        """1 where the bloated fast set meets ``U``, else 0: what the decision is a function of."""
+        hit = np.isinf(np.asarray(self.estimate(y_fast), dtype=float)).astype(float)
+        return "bloated_set_meets_unsafe", float(hit) if np.ndim(y_fast) == 1 else hit
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "rs_bloat", "eps": self.eps, "mu": self.mu, "equation": "offPolRS"}
@@ -100,6 +108,7 @@ def reach_policies(eps: float, unsafe: Unsafe, codec: TubeCodec, *, seed: int = 
     loss_nav: when the bloated fast set meets ``U`` and the slow set does not.
     """
     mu = 1.0 / (1.0 - eps)
+    estimator: LossGapEstimator = BloatedReachGap(eps, unsafe, codec)  # typed: mypy checks the protocol
 
     def gap(y_fast: Any, y_slow: Any, y_true: Any) -> Any:
         with np.errstate(invalid="ignore"):  # inf - inf: both sets meet U, the call gains nothing (NaN -> 0)
@@ -109,6 +118,6 @@ def reach_policies(eps: float, unsafe: Unsafe, codec: TubeCodec, *, seed: int = 
         "fast": make_policy("fast"),
         "slow": make_policy("slow"),
         "random": make_policy("random", p=0.5, seed=seed),
-        "selector": make_policy("selector", estimator=BloatedReachGap(eps, unsafe, codec), name="selector:rs_bloat"),
+        "selector": make_policy("selector", estimator=estimator, name="selector:rs_bloat"),
         "oracle": make_policy("oracle", gap_fn=gap),
     }

@@ -47,22 +47,30 @@ def _paper_line(res: TaxiNetResult) -> str:
             f"slow calls | paper: +22.22%, 10.18% from the oracle, 68.6% slow calls")
 
 
-def _format_sweep(sweep: dict[str, Any]) -> str:
-    lines = [f"{'lambda':>9} {'fast':>9} {'slow':>9} {'random':>9} {'selector':>9} {'oracle':>9}  "
-             f"{'sel. share':>10} {'orc. share':>10}  {'vs best fixed':>14} {'(std)':>8} {'to oracle':>9}"]
+#: The selector whose table estimates the gap of each accounting: Lemma 1's L(y_fast, y_slow), or Theorem 1's
+#: L(y_fast, y_true) - L(y_slow, y_true) (fitted on the calibration pairs' ground truth; both read the score).
+MATCHING_SELECTOR = {"lemma1": "selector:empirical", "theorem1": "selector:empirical(theorem1)"}
+
+
+def _format_sweep(sweep: dict[str, Any], sel: str) -> str:
+    cols = [k for k in ("fast", "slow", "random", "selector:empirical", "selector:empirical(theorem1)", "oracle")
+            if k in sweep["points"][0]["policies"]]
+    names = {"selector:empirical": "sel. L1", "selector:empirical(theorem1)": "sel. T1"}
+    lines = [f"{'lambda':>9} " + " ".join(f"{names.get(k, k):>9}" for k in cols)
+             + f"  {'share':>7} {'oracle':>7}  {'vs best fixed':>14} {'(std)':>7} {'to oracle':>9}"]
     for r in sweep["points"]:
         p = r["policies"]
-        v = r["vs_best_fixed"]["selector:empirical"]
-        lines.append(f"{r['lam']:>9.2e} " + " ".join(f"{p[k]['total_reward']:>9.3f}" for k in
-                                                     ("fast", "slow", "random", "selector:empirical", "oracle"))
-                     + f"  {100 * p['selector:empirical']['slow_share']:>9.1f}% "
-                       f"{100 * p['oracle']['slow_share']:>9.1f}%  {100 * v['improvement']:>+13.2f}% "
-                       f"{v['difference_std']:>8.3f} {100 * v['gap_to_oracle']:>8.2f}%")
+        v = r["vs_best_fixed"][sel]
+        lines.append(f"{r['lam']:>9.2e} " + " ".join(f"{p[k]['total_reward']:>9.3f}" for k in cols)
+                     + f"  {100 * p[sel]['slow_share']:>6.1f}% {100 * p['oracle']['slow_share']:>6.1f}%  "
+                       f"{100 * v['improvement']:>+13.2f}% {v['difference_std']:>7.3f} "
+                       f"{100 * v['gap_to_oracle']:>8.2f}%")
     return "\n".join(lines)
 
 
 def _format_checks(c: dict[str, Any]) -> str:
-    lines = [f"APGR over the sweep: selector {c['apgr']:.3f}, oracle {c['apgr_oracle']:.3f} (random routing: 0.500)",
+    lines = [f"APGR over the sweep: {c['selector']} {c['apgr']:.3f}, oracle {c['apgr_oracle']:.3f} "
+             "(random routing: 0.500)",
              f"worst lambda against the best fixed policy: {c['worst_lam']:.2e}, difference "
              f"{c['worst_difference']:+.4f} ({c['worst_difference_in_std']:+.1f} bootstrap std; "
              f"{'worse beyond noise' if c['worse_beyond_noise'] else 'not worse beyond noise'})"]
@@ -131,11 +139,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     report["lambda_sweep"] = {}
     for acc, (_, means) in ACCOUNTINGS.items():
         sweep = lambda_sweep(pairs, cal, settings["paper"], lams, accounting=acc, cal_pairs=cal_pairs)  # type: ignore[arg-type]
-        checks = sweep_checks(sweep)
+        sel = MATCHING_SELECTOR[acc] if MATCHING_SELECTOR[acc] in sweep["apgr"] else "selector:empirical"
+        checks = sweep_checks(sweep, sel)
         report["lambda_sweep"][acc] = sweep | {"checks": checks}
         print(f"\n== lambda sweep, paper costs | {means} ==")
-        print("total reward over the test images:")
-        print(_format_sweep(sweep))
+        print(f"total reward over the test images; share, vs best fixed and to oracle are those of {sel}")
+        print(_format_sweep(sweep, sel))
         print(_format_checks(checks))
         if not args.no_plots:
             from scenarios.plots import plot_sweep_cost_vs_loss

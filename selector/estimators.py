@@ -240,6 +240,8 @@ class GapTable:
         lines = [f"{head}  ({self.method}, {sum(self.counts)} samples)"]
         if self.center is not None:
             lines.append("c = [" + ", ".join(f"{c:.4g}" for c in self.center) + "]")
+        if self.source is not None:
+            lines.append(f"scores of {self.source}")
         lines += [
                  f"{'from':>12} {'to':>12} {'n':>7} {'mean gap':>12}"]
         for low, high, n, v in self.rows():

@@ -34,7 +34,11 @@ def predictor(kind: str = "slow", seed: int = 0) -> Predictor:
     import torch
 
     torch.manual_seed(seed)
-    return Predictor(build_slow(), Preprocessor(), kind)  # type: ignore[arg-type]
+    m = build_slow()
+    with torch.no_grad():  # random weights answer far outside the label box; keep them inside it, as trained ones
+        m.fc.weight.mul_(0.01)
+        m.fc.bias.zero_()
+    return Predictor(m, Preprocessor(), kind)  # type: ignore[arg-type]
 
 
 FAST_TIER_ID = "fast_tier_int8.pt@sha256:test0000test0000"

@@ -39,8 +39,9 @@ def test_gap_analysis_prints_and_writes_every_score_in_both_accountings(tmp_path
     res = json.loads(out.read_text())
     assert set(res["accountings"]) == {"lemma1", "theorem1"}
     scores = set(res["accountings"]["lemma1"]["scores"])
-    assert {"mirror", "sq_norm", "abs_d", "abs_theta", "darkness"} <= scores
-    assert ("gap_head" in scores) == (fast == "shipped")
+    assert {"sq_norm", "abs_d", "abs_theta", "darkness"} <= scores
+    # the shipped tier sees the mirror image already; the PTQ twin gets the mirror pass as a score
+    assert ("gap_head" in scores) == (fast == "shipped") and ("mirror" in scores) == (fast == "ptq")
     for acc in res["accountings"].values():
         assert acc["ideal"]["headroom_recovered"] == 1.0 and 0.5 < acc["ideal"]["apgr"] <= 1.0
         assert len(acc["quantiles"]) == len(res["quantile_levels"])

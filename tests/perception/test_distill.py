@@ -116,7 +116,7 @@ def test_the_protocol_runs_end_to_end_and_records_where_every_image_went(tmp_pat
     assert fast.score_names == ("gap_head",) and fast.preprocessor.height == 24
     [p] = fast.predict([np.zeros((200, 360, 3), np.uint8)])
     assert set(p.scores) == {"gap_head"}
-    assert card["evaluation"]["n"] == 32 and "fast+mirror" in card["benchmark"]["models"]
+    assert card["evaluation"]["n"] == 32 and card["benchmark"]["fast_views"] == 2
     # run again: every stage is found done, nothing is retrained
     before = (tmp_path / "run" / "fast" / "fast_tier_int8.pt").stat().st_mtime_ns
     again = run(tmp_path / "run", slow, _cfg(tmp_path, "run/fast", val_start=16), calibration=("calibration", 48, 64),

@@ -52,6 +52,16 @@ def test_shipped_weights_are_small_state_dicts_loaded_safely(card):
     assert not [p for p in ASSETS.glob("*.pt") if p not in (slow_w, fast_w)]  # no stale weights ship
 
 
+@pytest.mark.parametrize("kind", ["fast", "slow"])
+def test_the_traced_model_that_serves_computes_what_the_eager_one_does(tiers, kind):
+    p = dict(zip(("fast", "slow"), tiers, strict=True))[kind]
+    assert isinstance(p.model, torch.jit.ScriptModule)
+    x = torch.from_numpy(p.preprocessor.batch(generate("test", 5)[0]))
+    with torch.inference_mode():
+        for n in (1, 2, 5):  # traced at batch 1, exact at every batch size
+            torch.testing.assert_close(p.model(x[:n]), p.eager(x[:n]), rtol=1e-5, atol=1e-6)
+
+
 def test_the_card_records_how_each_tier_was_made(card, tiers):
     fast, slow = tiers
     s, f = card.model("slow"), card.model("fast")
@@ -67,8 +77,9 @@ def test_the_card_records_how_each_tier_was_made(card, tiers):
     assert f["identity"] == fast.identity and s["identity"] == slow.identity
     assert fast.score_names == ("gap_head",)
     # the trunk is int8, the heads float
-    kinds = {type(m).__name__ for m in fast.model.modules()}
-    assert "QuantizedConvReLU2d" in kinds and isinstance(fast.model.head, torch.nn.Linear)
+    kinds = {type(m) for m in fast.eager.modules()}
+    assert torch.ao.nn.intrinsic.quantized.ConvReLU2d in kinds and torch.ao.nn.quantized.Conv2d in kinds
+    assert isinstance(fast.eager.head, torch.nn.Linear) and type(fast.eager.head) is torch.nn.Linear
     assert card.data["runs"] and card.data["evaluation"]["n"] >= 2000
 
 

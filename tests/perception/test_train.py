@@ -5,7 +5,8 @@ import json
 import pytest
 import torch
 
-from perception.train import TrainConfig, main, train
+from perception.pipeline import main
+from perception.train import TrainConfig, train
 
 pytestmark = pytest.mark.model
 
@@ -42,5 +43,5 @@ def test_resume_refuses_another_configuration_and_a_missing_checkpoint(tmp_path,
     train(cfg, quiet=True, max_steps=2)
     with pytest.raises(ValueError, match="another configuration"):
         train(TrainConfig(**{**cfg.__dict__, "lr": 1e-4}), resume=True, quiet=True)
-    assert main(["--out", str(tmp_path / "x"), "--epochs", "0"]) == 2
+    assert main(["--out", str(tmp_path / "x"), "--slow-epochs", "0"]) == 2
     assert "epochs must be >= 1" in capsys.readouterr().err

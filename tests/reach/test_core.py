@@ -203,4 +203,6 @@ def test_offpolrs_calls_the_slow_model_only_when_the_bloated_fast_set_meets_the_
     assert pols["slow"].actions(rows_fast, 0.05, w).tolist() == [1, 1, 1, 1]
     d = pols["selector"].decide(near.to_vector(), 0.05, w)
     assert d.model == "slow" and d.estimator == "rs_bloat"
+    assert (d.score, d.score_value) == ("bloated_set_meets_unsafe", 1.0)
+    assert pols["selector"].decide(far.to_vector(), 0.05, w).score_value == 0.0
     assert pols["selector"].decide(near.to_vector(), math.inf, w).model == "fast"  # slow tier unreachable

@@ -90,7 +90,7 @@ def test_the_lambda_sweep_grades_and_its_checks_read_it(scored):
     assert shares[0] > 0.95 and shares[-1] < 0.05 and all(b <= a for a, b in zip(shares, shares[1:], strict=False))
     # a score that knows the error: well above random routing, below the oracle
     assert 0.6 < sweep["apgr"]["selector:empirical"] < sweep["apgr"]["oracle"]
-    c = sweep_checks(sweep)
+    c = sweep_checks(sweep)  # the Lemma 1 table, scored in its own accounting
     assert c["apgr"] == sweep["apgr"]["selector:empirical"] and not c["worse_beyond_noise"]
     for r in c["at_oracle_band"]:
         assert 0.35 <= r["oracle_slow_share"] <= 0.5 and r["improvement"] > 0 and r["gap_to_oracle"] >= 0

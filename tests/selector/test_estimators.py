@@ -468,7 +468,7 @@ def test_isotonic_fit_of_many_blocks_matches_the_reference():
 
     rng = np.random.default_rng(3)
     x = np.sort(rng.random(20_000))
-    g = x + rng.normal(0, 0.05, x.size)
+    g = x + rng.normal(0, 0.002, x.size)  # small noise: about 2,000 blocks
     vals, wts, sizes = _pava(g, np.ones_like(g))
     assert len(vals) > 1000  # many blocks: the case the quadratic loop was slow on
     assert _merge_blocks(vals, wts, sizes, 50, 16) == _merge_reference(vals, wts, sizes, 50, 16)
