@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 # Extras installed by `make install`: everything (the edge extra includes the cloud and the models).
 EXTRAS ?= loadtest,rover,test
-PYTEST_ARGS ?= -m "not slow"
+PYTEST_ARGS ?=
 
 # Extra arguments of edgecloud-train for `make models` (for example --slow-from perception/assets).
 TRAIN_ARGS ?=

@@ -35,9 +35,11 @@ from selector import (
     Policy,
     RandomPolicy,
     RewardWeights,
+    SelectorError,
     make_policy,
 )
 from selector.features import score_name
+from serving.errors import InvalidParameter
 
 __all__ = ["EdgeResult", "EdgeService", "Overrides", "check_calibration"]
 
@@ -129,15 +131,26 @@ class EdgeService:
         self._last_frame: tuple[bytes, str] | None = None
         self._prober: asyncio.Task[None] | None = None
         self._probing = asyncio.Lock()
+        # the configured default must be servable: a bad one fails at start, not on the first frame
+        self.policy(settings.policy, settings.estimator, settings.target_slow_share, _default=True)
 
     # -- policies ---------------------------------------------------------------------------------
 
-    def policy(self, name: str, estimator: str, target_share: float | None = None) -> Policy:
+    def policy(self, name: str, estimator: str, target_share: float | None = None, *,
+               _default: bool = False) -> Policy:
+        """The policy for a request. An estimator or target share that this calibration cannot serve (for
+        instance ``lr_bound`` on a two-sided calibration) raises :class:`InvalidParameter` for a request's
+        override and :class:`selector.SelectorError` for the configured default."""
         if name == "selector":
             key = (estimator, target_share)
             if key not in self._selectors:
-                self._selectors[key] = make_policy("selector", estimator=self.calibration.estimator(estimator),
-                                                   name=f"selector:{estimator}", target_share=target_share)
+                try:
+                    self._selectors[key] = make_policy("selector", estimator=self.calibration.estimator(estimator),
+                                                       name=f"selector:{estimator}", target_share=target_share)
+                except SelectorError as exc:
+                    if _default:
+                        raise
+                    raise InvalidParameter(str(exc)) from exc
             return self._selectors[key]
         if name == "random":
             return self._random

@@ -23,6 +23,7 @@ from typing import Any, get_args
 from edge_client.service import EdgeService, Overrides
 from edge_client.settings import EdgeSettings, EstimatorName, PolicyName
 from perception.errors import InputError
+from serving.errors import InvalidParameter
 from serving.zenoh_util import (
     EDGE_TELEMETRY,
     FrameHeader,
@@ -138,7 +139,7 @@ class ZenohBridge:
                 body = result.to_dict()
                 if self.metrics is not None:
                     self.metrics.record(self.service, result, "zenoh")
-            except InvalidOverride as exc:
+            except (InvalidOverride, InvalidParameter) as exc:
                 slot.errors += 1
                 body = {"error": {"status": 422, "code": "invalid_parameter", "message": str(exc)}, "frame": frame}
             except InputError as exc:

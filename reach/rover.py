@@ -55,6 +55,29 @@ class Bicycle:
         return np.array([px + dt * v * math.cos(yaw), py + dt * v * math.sin(yaw),
                          yaw + dt * gain * v * math.tan(d) / L, v + dt * a])
 
+    def rollouts(self, x0: ArrayLike, controls: ArrayLike, rng: np.random.Generator, k: int) -> NDArray[np.float64]:
+        """``k`` trajectories of the *nonlinear* bicycle from ``x0`` under ``controls`` ``(T, 2)``, shape
+        ``(k, T+1, 4)``: each with its own yaw-rate gain, uniform in ``[1 - w, 1 + w]`` and held over the
+        horizon, and a yaw-rate disturbance uniform in ``[-b, b]`` drawn afresh at every step (slip varies
+        along the way). This is the ground truth the linearized interval system approximates."""
+        if k < 1:
+            raise ValueError("k must be >= 1")
+        u = np.asarray(controls, dtype=float).reshape(-1, 2)
+        T, dt, L = u.shape[0], self.dt, self.wheelbase
+        w, b = self.yaw_uncertainty, self.yaw_drift
+        gain = rng.uniform(1 - w, 1 + w, k)
+        drift = rng.uniform(-b, b, (k, T))
+        out = np.empty((k, T + 1, 4))
+        x = np.broadcast_to(np.asarray(x0, dtype=float), (k, 4)).copy()
+        out[:, 0] = x
+        for t in range(T):
+            a, d = u[t]
+            px, py, yaw, v = x.T
+            x = np.column_stack([px + dt * v * np.cos(yaw), py + dt * v * np.sin(yaw),
+                                 yaw + dt * (gain * v * math.tan(d) / L + drift[:, t]), v + dt * a])
+            out[:, t + 1] = x
+        return out
+
     def jacobians(self, xb: ArrayLike, ub: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                                                 NDArray[np.float64]]:
         """``A``, ``B``, ``c`` of the step linearized about ``(xb, ub)`` (nominal gain)."""

@@ -26,8 +26,7 @@ score against the slow model (Lemma 1).
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -62,6 +61,7 @@ __all__ = [
     "fit_least_squares",
     "leverage_coreset",
     "leverage_scores",
+    "readings_of_an_improvement",
     "run",
 ]
 
@@ -263,9 +263,13 @@ class _Models:
 
 
 def _policies(cfg: LinRegConfig, cal: Calibration, trial_seed: int) -> list[Policy | BudgetedPolicy]:
-    estimators = [cal.estimator("lr_bound"), cal.estimator("empirical")]
+    # Eq. offPolLR only under its premise (the one-sided relation on every input: the paper setting);
+    # Eq. offPolDNN where its epsilon < 1
+    estimators: list[Any] = [cal.estimator("empirical")]
     if cal.epsilon < 1:
-        estimators.insert(1, cal.estimator("dnn_bound"))
+        estimators.insert(0, cal.estimator("dnn_bound"))
+    if cal.relation == "one_sided" and cal.delta == 0:
+        estimators.insert(0, cal.estimator("lr_bound"))
     out: list[Policy | BudgetedPolicy] = [
         make_policy("fast"),
         make_policy("slow"),
@@ -290,6 +294,9 @@ def run(cfg: LinRegConfig, *, progress: Callable[[Iterable[int]], Iterable[int]]
     cal = calibrate(
         yf_cal, ys_cal, delta=delta,
         relation="one_sided" if paper else "two_sided",
+        # paper: Property 1 holds on every input by construction (delta = 0), so epsilon is the observed max;
+        # coreset: the conformal rank, which holds for a new input with probability >= 1 - delta
+        finite_sample=not paper,
         M=physical_loss_bound(np.zeros(ys_cal.shape[1]), np.full(ys_cal.shape[1], high)),
         center=None if paper else "mean",
         metadata={"setting": cfg.setting, "n": cfg.n_calibration},
@@ -352,21 +359,42 @@ def run(cfg: LinRegConfig, *, progress: Callable[[Iterable[int]], Iterable[int]]
                         curve_stats, (ticks + 1).tolist())
 
 
+def readings_of_an_improvement(totals: Mapping[str, float], selector: str, *, c_fast: float, c_slow: float,
+                               baselines: Sequence[str] = ("fast", "slow", "random")) -> dict[str, Any]:
+    """A selector's "x% higher reward than a benchmark" under both readings, with what bounds each.
+
+    Every step's reward is ``-(alpha * L + beta * cost) <= -beta * c_fast < 0``, so every total is negative.
+
+    * Standard reading ``(R_sel - R_B) / |R_B|``: equal to ``1 - R_sel / R_B`` with ``R_sel / R_B > 0``, so it is
+      below 100% for every policy and every baseline, whatever the losses and costs.
+    * Selector-relative reading ``(R_sel - R_B) / |R_sel|`` (dividing by the selector's own magnitude):
+      ``|R_B| / |R_sel| - 1``. Against Slow scored against the slow output (Lemma 1: Slow's loss is 0,
+      ``|R_slow| = beta * (c_fast + c_slow)`` per step) and ``|R_sel| >= beta * c_fast`` per step, so it is at
+      most ``(c_fast + c_slow) / c_fast - 1``. Against a baseline with a loss (Fast, Random) ``|R_B|`` grows
+      with that loss and the reading has no ceiling (``None``).
+    """
+    r_sel = totals[selector]
+    if r_sel >= 0 or any(totals[b] >= 0 for b in baselines):
+        raise ValueError("every total reward is negative when costs are positive; got a non-negative one")
+    standard = {b: (r_sel - totals[b]) / abs(totals[b]) for b in baselines}
+    relative = {b: (r_sel - totals[b]) / abs(r_sel) for b in baselines}
+    # None: no ceiling (JSON has no infinity)
+    ceiling = {b: ((c_fast + c_slow) / c_fast - 1 if c_fast > 0 else None) if b == "slow" else None
+               for b in baselines}
+    return {"standard": standard, "standard_bound": 1.0, "selector_relative": relative,
+            "selector_relative_ceiling": ceiling}
+
+
 def _paper_comparison(cfg: LinRegConfig, totals: dict[str, float], heads: dict[str, Any]) -> dict[str, Any]:
     """Our figures under the readings of the paper's "245.4% higher reward than benchmarks"."""
-    sel = "selector:lr_bound"
+    sel = next(n for n in ("selector:lr_bound", "selector:dnn_bound", "selector:empirical") if n in totals)
     r_sel = totals[sel]
     bench = {b: totals[b] for b in ("fast", "slow", "random")}
     mean_bench = float(np.mean(list(bench.values())))
-    # Every policy pays beta * c_fast per step, so R_selector <= -beta * c_fast * steps; against the Slow
-    # benchmark, (R_slow - R_sel) / |R_sel| can therefore never exceed (c_fast + c_slow) / c_fast - 1.
-    ceiling = (cfg.c_fast + cfg.c_slow) / cfg.c_fast - 1 if cfg.c_fast > 0 else math.inf
     return {
         "paper_improvement": PAPER_IMPROVEMENT,
         "selector": sel,
         "improvement_over_best_baseline": heads[sel]["improvement_over_best_baseline"],
         "improvement_over_mean_of_baselines": (r_sel - mean_bench) / abs(mean_bench),
-        "improvement_over_each_baseline": {b: (r_sel - v) / abs(v) for b, v in bench.items()},
-        "slow_benchmark_relative_to_selector": (r_sel - bench["slow"]) / abs(r_sel),
-        "ceiling_of_slow_relative_to_selector": ceiling,
+        **readings_of_an_improvement(totals, sel, c_fast=cfg.c_fast, c_slow=cfg.c_slow),
     }

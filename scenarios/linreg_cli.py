@@ -67,20 +67,30 @@ def _progress(label: str, quiet: bool) -> Any:
     return lambda it: tqdm(it, desc=label, unit="trial", file=sys.stderr, leave=False, disable=None)
 
 
+def _pct(v: float) -> str:
+    return f"{round(100 * v, 1) + 0.0:+.1f}%"
+
+
+def _ceiling(v: float | None) -> str:
+    return "no ceiling" if v is None else f"ceiling {100 * v:.1f}%"
+
+
 def _explain(res: LinRegResult) -> str:
     pc = res.paper_comparison
-    ceiling = pc["ceiling_of_slow_relative_to_selector"]
+    std, rel, ceil = pc["standard"], pc["selector_relative"], pc["selector_relative_ceiling"]
+    each = ", ".join(f"{_pct(v)} vs {k}" for k, v in std.items())
+    rel_each = ", ".join(f"{_pct(v)} vs {k} ({_ceiling(ceil[k])})" for k, v in rel.items())
     return "\n".join([
         f"paper: the selector earns {100 * PAPER_IMPROVEMENT:.1f}% higher reward than the benchmarks.",
-        f"ours ({pc['selector']}): {100 * pc['improvement_over_best_baseline']:+.1f}% vs the best baseline, "
-        f"{100 * pc['improvement_over_mean_of_baselines']:+.1f}% vs the mean of Fast/Slow/Random, "
-        + ", ".join(f"{round(100 * v, 1) + 0.0:+.1f}% vs {k}" for k, v in pc["improvement_over_each_baseline"].items())
-        + ".",
-        f"Read as (R_slow - R_selector)/|R_selector| it is "
-        f"{round(100 * pc['slow_benchmark_relative_to_selector'], 1) + 0.0:+.1f}%. "
-        f"That reading cannot exceed {100 * ceiling:.0f}% = (c_fast + c_slow)/c_fast - 1 here, because every policy "
-        f"pays beta*c_fast per step; 245.4% is {100 * PAPER_IMPROVEMENT / ceiling:.0f}% of that ceiling, which a "
-        "stream reaches only when the fast model is almost always good enough (no offloads, near-zero loss).",
+        f"ours ({pc['selector']}), standard reading (R_sel - R_B)/|R_B|: "
+        f"{_pct(pc['improvement_over_best_baseline'])} vs the best baseline, "
+        f"{_pct(pc['improvement_over_mean_of_baselines'])} vs the mean of Fast/Slow/Random, {each}.",
+        "  Every step's reward is at most -beta*c_fast < 0, so R_sel/R_B > 0 and this reading is below 100% for "
+        "any policy against any baseline: 245.4% is not a figure of this reading.",
+        f"selector-relative reading (R_sel - R_B)/|R_sel|: {rel_each}.",
+        f"  Against Slow (loss 0 when scored against the slow output) it cannot exceed (c_fast + c_slow)/c_fast - 1 "
+        f"= {100 * ceil['slow']:.1f}%: 245.4% would need a selector that answers almost every input locally "
+        "at almost no loss. Against Fast or Random it grows with their loss without bound.",
     ])
 
 

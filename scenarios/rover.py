@@ -14,12 +14,18 @@ A policy's verdict for a step is safe when the set it relies on misses the unsaf
 ``B_{1/(1-eps)}(y_fast)`` when it answers fast (Eq. loss_nav's ``Theta_fast``), the slow tube when it calls
 the slow model; "Fast, unbloated" relies on the raw fast tube, to show what the bloating buys. A
 **collision** is a safe verdict while the slow tube meets ``U`` (against the slow set) or while any of
-``gt_samples`` sampled trajectories of the same uncertain system enters ``U`` (against a dense ground
-truth). A **false alarm** is an unsafe verdict while the slow tube is clear (the rover would stop for
-nothing). The reward is Eq. 1 with ``alpha = 0.7``, ``beta = 0.3`` (the paper's), the loss of Eq. loss_nav
-(0, or infinite when the set relied on meets ``U``) and the measured compute time as the cost.
+``gt_samples`` trajectories of the nonlinear bicycle under the perturbations (gain and yaw-rate
+disturbance sampled, the planned controls applied; :meth:`reach.rover.Bicycle.rollouts`) enters ``U``
+(against the ground truth, which the tubes' frozen linearization only approximates). A **false alarm** is
+an unsafe verdict while the slow tube is clear (the rover would stop for nothing). The reward is Eq. 1
+with ``alpha = 0.7``, ``beta = 0.3`` (the paper's), the loss of Eq. loss_nav (0, or infinite when the set
+relied on meets ``U``) and the measured compute time as the cost.
 
-``eps`` is calibrated first on separate calibration routes (Property 3, :mod:`reach.calibration`).
+``eps`` is calibrated first on separate calibration routes, one run per route (Property 3,
+:mod:`reach.calibration`). The **Oracle** knows both tubes and chooses, per step, the better of the paper's
+two actions (the bloated fast tube or the slow tube) under Eq. loss_nav, so it bounds every policy that
+chooses between those two; "Fast, unbloated" is not such a policy (it relies on a set that Property 3 does
+not cover), so the oracle does not bound it: its row shows what the bloating buys against the truth.
 """
 
 from __future__ import annotations
@@ -49,7 +55,8 @@ CRATERS = (Crater(45.0, 60.0, 12.0, 5.0), Crater(105.0, 35.0, 10.0, 4.5), Crater
 #: Route specifications on the default terrain: fixed waypoints far from every crater; arcs that skirt a
 #: crater's unsafe rim at a clearance (``("skirt", crater, from_deg, to_deg, clearance_m)``); and approaches
 #: that drive toward a crater along the ray at ``deg`` and turn away ``clearance_m`` before its unsafe rim
-#: (``("approach", crater, deg, clearance_m)``), the "tricky turns close to an obstacle" of the paper.
+#: (``("approach", crater, deg, clearance_m[, out_m])``, leaving over ``out_m`` meters, 14 by default: a
+#: shorter exit is a sharper turn), the "tricky turns close to an obstacle" of the paper.
 #: :func:`resolve_routes` turns them into waypoints against the terrain.
 ROUTES: dict[str, Any] = {
     "far-south": [(8.0, 6.0), (40.0, 9.0), (80.0, 7.0)],
@@ -67,6 +74,8 @@ CALIBRATION_ROUTES: dict[str, Any] = {
     "cal-turn-1": ("approach", 1, 300.0, 4.0),
     "cal-turn-2": ("approach", 2, 330.0, 4.0),
     "cal-turn-3": ("approach", 0, 90.0, 4.0),
+    "cal-hairpin": ("approach", 1, 120.0, 3.0, 3.0),
+    "cal-skirt-2": ("skirt", 1, 60.0, 150.0, 3.0),
 }
 
 
@@ -108,9 +117,9 @@ def resolve_routes(sc: RoverScenario, specs: dict[str, Any]) -> dict[str, list[t
             c = CRATERS[k]
             out[name] = skirt(sc.unsafe, (c.x, c.y), a0, a1, clearance)
         elif isinstance(spec, tuple) and spec and spec[0] == "approach":
-            _, k, deg, clearance = spec
+            _, k, deg, clearance, *exit_m = spec
             c = CRATERS[k]
-            out[name] = approach(sc.unsafe, (c.x, c.y), deg, clearance)
+            out[name] = approach(sc.unsafe, (c.x, c.y), deg, clearance, **({"out": exit_m[0]} if exit_m else {}))
         else:
             out[name] = [(float(p[0]), float(p[1])) for p in spec]
     return out
@@ -185,8 +194,8 @@ def route_steps(sc: RoverScenario, tr: Track, rng: np.random.Generator, *,
         f = sc.fast(sys, x, rng=rng, controls=u)
         s = sc.slow(sys, x, rng=rng, controls=u)
         gt = False
-        if ground_truth:
-            states = sys.propagate(sys.sample(rng, sc.gt_samples), x, u)
+        if ground_truth:  # the nonlinear bicycle under the perturbations, not the frozen linearization
+            states = sc.bicycle.rollouts(x, plan, rng, sc.gt_samples)
             gt = bool(sc.unsafe.contains_points(states[:, :, :2].reshape(-1, 2)).any())
         out.append(StepRecord(f.tube, s.tube, f.seconds, s.seconds, gt, f.samples, s.samples))
     return out
@@ -194,16 +203,17 @@ def route_steps(sc: RoverScenario, tr: Track, rng: np.random.Generator, *,
 
 def calibrate(sc: RoverScenario, routes: dict[str, list[tuple[float, float]]], rng: np.random.Generator,
               gain_range: tuple[float, float] = (0.9, 1.1)) -> EpsCalibration:
-    """eps from the fast and slow tubes of every step of the calibration routes."""
+    """eps from the fast and slow tubes of the calibration routes, one run per route (the guarantee's unit)."""
     mpc = MPC(sc.bicycle, speed=sc.speed)
-    pairs = []
+    runs = []
     for wp in routes.values():
         tr = track(reference_path(wp), mpc, gain=float(rng.uniform(*gain_range)))
-        pairs += [(r.fast, r.slow) for r in route_steps(sc, tr, rng, ground_truth=False)]
-    return calibrate_epsilon(pairs, dims=[0, 1])
+        runs.append([(r.fast, r.slow) for r in route_steps(sc, tr, rng, ground_truth=False)])
+    return calibrate_epsilon(runs, dims=[0, 1])
 
 
-def score_route(sc: RoverScenario, res: RouteResult, eps: float, weights: RewardWeights) -> None:
+def score_route(sc: RoverScenario, res: RouteResult, eps: float, weights: RewardWeights, *, index: int = 0) -> None:
+    """Every policy on the steps of one route; ``index`` seeds Random per route (its own coins on each)."""
     codec = sc.codec
     mu = 1.0 / (1.0 - eps)
     fast_rows = codec.rows([r.fast for r in res.steps])
@@ -217,7 +227,7 @@ def score_route(sc: RoverScenario, res: RouteResult, eps: float, weights: Reward
     loss_fast = np.where(bloated_meets, np.inf, 0.0)
     loss_slow = np.where(slow_meets, np.inf, 0.0)
     w = weights
-    pols = reach_policies(eps, sc.unsafe, codec, seed=sc.seed)
+    pols = reach_policies(eps, sc.unsafe, codec, seed=sc.seed * 1_000_003 + index)
     acts: dict[str, NDArray[np.int8]] = {}
     for name, pol in pols.items():
         kw = {"y_slow": slow_rows} if name == "oracle" else {}
@@ -256,11 +266,11 @@ def run_scenario(terrain: Terrain | None = None, *, routes: dict[str, Any] | Non
     t_cal = time.perf_counter() - t0
     mpc = MPC(sc.bicycle, speed=sc.speed)
     results = []
-    for name, wp in resolve_routes(sc, routes or ROUTES).items():
+    for i, (name, wp) in enumerate(resolve_routes(sc, routes or ROUTES).items()):
         path = reference_path(wp)
         tr = track(path, mpc, gain=float(rng.uniform(0.9, 1.1)))
         res = RouteResult(name, tr, route_steps(sc, tr, rng))
-        score_route(sc, res, cal.eps, w)
+        score_route(sc, res, cal.eps, w, index=i)
         res.summary["route"] = {"min_clearance_m": _clearance(sc, tr), "length_m": float(path.s[-1]),
                                 "max_cross_track_m": float(tr.cross_track.max())}
         results.append(res)

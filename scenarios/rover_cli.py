@@ -178,8 +178,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"models: fast p = {rep['models']['fast']['p']}, delta = {rep['models']['fast']['delta']} "
           f"({rep['models']['fast']['samples_per_test']} samples per test); slow p = {rep['models']['slow']['p']}, "
           f"delta = {rep['models']['slow']['delta']} ({rep['models']['slow']['samples_per_test']} samples per test)")
-    print(f"eps = {rep['eps']:.4f} (bloating x{cal['mu']:.3f}) from {cal['runs']} calibration steps; a new step "
-          f"needs more with probability <= {cal['exceed_probability_bound']:.4f}")
+    print(f"eps = {rep['eps']:.4f} (bloating x{cal['mu']:.3f}) from {cal['runs']} calibration routes "
+          f"({cal['steps']} steps); a new route exchangeable with them needs more bloating, at any of its steps, "
+          f"with probability <= 1/{cal['runs'] + 1} = {cal['exceed_probability_bound']:.3f} (steps within a route "
+          "are dependent: the guarantee counts routes)")
     for name, rows in rep["routes"].items():
         r = rows["route"]
         title = (f"\n== {name}: {r['length_m']:.0f} m, closest approach to an unsafe cell "
@@ -187,6 +189,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                  f"max cross-track error {r['max_cross_track_m']:.3f} m ==")
         print(format_table(rows, title))
     print(format_table(rep["totals"], f"\n== all routes ({time.perf_counter() - t0:.0f} s) =="))
+    print("Oracle: per step, the better of the two actions (bloated fast tube, slow tube) knowing both; it bounds "
+          "Fast, Slow, Random and the Selector. 'fast (unbloated)' relies on the raw fast tube, outside that "
+          "action space and outside Property 3, so the oracle does not bound it; its collisions against the "
+          "truth are what the bloating (and the selector) protect against.")
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(_finite(rep), args.out / "rover.json")
     if not args.no_plots:

@@ -6,10 +6,11 @@
   ``1 - delta`` share of the samples. The relation is Eq. coresetDNN, ``y_fast in [(1-eps) y_slow,
   (1+eps) y_slow]`` per coordinate (``relation="two_sided"``, the default), or Eq. coresetLR,
   ``y_fast in [y_slow, (1+eps) y_slow]`` (``relation="one_sided"``). Each sample has its own smallest
-  eps (the largest relative deviation over its coordinates, ``inf`` where no eps works); the fitted eps
-  is their ``ceil((1 - delta) n)``-th smallest. With ``finite_sample=True`` it is the
-  ``ceil((1 - delta)(n + 1))``-th smallest instead: for a new sample exchangeable with the calibration
-  set, the relation then holds with probability at least ``1 - delta`` (the split-conformal argument).
+  eps (the largest relative deviation over its coordinates, ``inf`` where no eps works). With
+  ``finite_sample=True`` (the default) the fitted eps is their ``ceil((1 - delta)(n + 1))``-th smallest:
+  for a new sample exchangeable with the calibration set, the relation then holds with probability at
+  least ``1 - delta`` (the split-conformal argument). With ``finite_sample=False`` it is the
+  ``ceil((1 - delta) n)``-th smallest, the empirical quantile, which carries no such guarantee.
 * ``M``, an upper bound on ``L(y_fast, y_slow)``: the *physical* bound when the caller gives one
   (:func:`physical_loss_bound` from output ranges), otherwise the *observed maximum* on the samples;
   ``M_source`` records which.
@@ -121,7 +122,7 @@ def fit_epsilon(
     delta: float,
     *,
     relation: Relation = "two_sided",
-    finite_sample: bool = False,
+    finite_sample: bool = True,
 ) -> float:
     """The smallest eps for which the relation holds on a ``1 - delta`` share of the samples.
 
@@ -178,8 +179,20 @@ class Calibration:
     metadata: dict[str, Any] = field(default_factory=dict)
 
     def estimator(self, name: str) -> LinearRegressionBound | DNNBound | EmpiricalGap:
-        """Build the estimator ``name`` (``lr_bound``, ``dnn_bound`` or ``empirical``) from this calibration."""
+        """Build the estimator ``name`` (``lr_bound``, ``dnn_bound`` or ``empirical``) from this calibration.
+
+        ``lr_bound`` (Eq. offPolLR) is a bound only under its premise, Property 1: the one-sided relation of
+        Eq. coresetLR holding on every input (``delta = 0``). Any other calibration refuses it with a
+        :class:`CalibrationError`; ``dnn_bound`` (Eq. offPolDNN) is the bound for a two-sided relation or a
+        ``delta > 0``.
+        """
         if name == LinearRegressionBound.name:
+            if self.relation != "one_sided" or self.delta > 0:
+                raise CalibrationError(
+                    "lr_bound (Eq. offPolLR) bounds the gap only when the one-sided relation of Eq. coresetLR "
+                    f"holds on every input; this calibration's epsilon is for the {self.relation.replace('_', '-')} "
+                    f"relation with delta = {self.delta:g}: use dnn_bound (Eq. offPolDNN), which matches it, "
+                    "or empirical")
             return LinearRegressionBound(self.epsilon)
         if name == DNNBound.name:
             return DNNBound(self.epsilon, self.delta, self.M)
@@ -276,7 +289,7 @@ def calibrate(
     *,
     delta: float = 0.05,
     relation: Relation = "two_sided",
-    finite_sample: bool = False,
+    finite_sample: bool = True,
     M: float | None = None,
     feature: str = "sq_norm",
     center: Literal["mean"] | ArrayLike | None = None,

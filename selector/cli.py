@@ -36,8 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--delta", type=float, default=0.05, help="share of pairs allowed outside the coreset relation")
     c.add_argument("--relation", choices=["two_sided", "one_sided"], default="two_sided",
                    help="Eq. coresetDNN (two_sided) or Eq. coresetLR (one_sided)")
-    c.add_argument("--finite-sample", action="store_true",
-                   help="use the conformal order statistic ceil((1-delta)(n+1)) for epsilon")
+    c.add_argument("--finite-sample", action=argparse.BooleanOptionalAction, default=True,
+                   help="epsilon as the conformal order statistic ceil((1-delta)(n+1)), which holds for a new "
+                   "exchangeable pair with probability >= 1-delta; --no-finite-sample: the empirical quantile")
     c.add_argument("--M", type=float, default=None,
                    help="physical bound on the loss; default: the observed maximum of L(y_fast, y_slow)")
     c.add_argument("--feature", default="sq_norm", help="feature of y_fast for the table (sq_norm, norm, max_abs, "

@@ -161,6 +161,21 @@ async def test_the_selector_reads_the_fast_tiers_gap_score_and_says_so():
             assert (await c.post("/v1/infer?target_share=1.5", content=png(), headers=PNG)).status_code == 422
 
 
+async def test_lr_bound_on_a_two_sided_calibration_is_a_422_not_a_wrong_bound():
+    cloud = cloud_app()
+    async with running(cloud):
+        async with running(edge_app(httpx.ASGITransport(app=cloud))) as c:
+            r = await c.post("/v1/infer?estimator=lr_bound", content=png(), headers=PNG)
+            assert r.status_code == 422
+            err = r.json()["error"]
+            assert err["code"] == "invalid_parameter" and "lr_bound" in err["message"] and "dnn_bound" in err["message"]
+            assert (await c.post("/v1/infer?estimator=dnn_bound", content=png(), headers=PNG)).status_code == 200
+    # as the configured default it stops the edge at start instead
+    with pytest.raises(CalibrationError, match="one-sided"):
+        async with running(edge_app(httpx.MockTransport(lambda r: httpx.Response(503)), estimator="lr_bound")):
+            pass
+
+
 @pytest.mark.parametrize("fast, cal, match", [
     (None, "scored", "does not emit"),  # a table keyed on a score this fast model lacks
     ("tier", "other", "recalibrate"),  # a table fitted on another model's scores

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from reach import BoxTube, IntervalMatrix, UncertainLinearSystem, example1, samples_for, statistical_reach
 from reach.calibration import bloat_factor, calibrate_epsilon
 from reach.policy import BloatedReachGap, TubeCodec, nav_loss, reach_policies
-from reach.statistical import ReachModel, bayes_factor, bayes_threshold, type_one_error_bound
+from reach.statistical import ReachModel, bayes_threshold, type_one_error_bound
 from reach.unsafe import GridUnsafe, PolygonUnsafe
 from selector import RewardWeights
 
@@ -26,14 +26,39 @@ def test_sample_counts_against_hand_values(p, delta, k):
     assert k == math.ceil(math.log(delta) / math.log(p)) - 1  # the closed form of the docstring
 
 
+def _k_from_first_principles(p: float, delta: float) -> int:
+    """K computed without reach.statistical: the posterior of a uniform prior after K successes in K trials is
+    Beta(K + 1, 1) (scipy), Jeffreys' Bayes factor is the posterior odds of H0: q >= p over its prior odds, and
+    the threshold T solves Zuliani et al.'s type I error bound pi1 / (pi1 + T pi0) = delta numerically."""
+    from scipy.optimize import brentq
+    from scipy.stats import beta
+
+    pi0, pi1 = beta.sf(p, 1, 1), beta.cdf(p, 1, 1)  # prior P(H0), P(H1) of the uniform prior
+    t = brentq(lambda T: pi1 / (pi1 + T * pi0) - delta, 1e-12, 1e15, xtol=1e-12, rtol=1e-14)
+
+    def factor(k: int) -> float:
+        return (beta.sf(p, k + 1, 1) / beta.cdf(p, k + 1, 1)) / (pi0 / pi1)
+
+    k = 1
+    while factor(k) < t * (1 - 1e-9):
+        k += 1
+    return k
+
+
+@pytest.mark.parametrize("p, delta", [(0.9, 0.1), (0.95, 0.05), (0.95, 0.01), (0.99, 0.01), (0.99, 0.05),
+                                      (0.999, 0.001), (0.8, 0.2), (0.97, 0.003)])
+def test_the_count_matches_the_bayes_factor_test_computed_from_first_principles(p, delta):
+    assert samples_for(p, delta) == _k_from_first_principles(p, delta)
+
+
 @given(p=st.floats(0.5, 0.9999), delta=st.floats(1e-6, 0.5))
 @settings(max_examples=200, deadline=None)
-def test_the_count_is_the_smallest_that_passes_the_bayes_factor_threshold(p, delta):
-    k, t = samples_for(p, delta), bayes_threshold(p, delta)
-    assert bayes_factor(k, p) >= t * (1 - 1e-9)
-    assert k == 1 or bayes_factor(k - 1, p) < t * (1 + 1e-9)
-    assert type_one_error_bound(p, t) == pytest.approx(delta)
-    assert 1 - p ** (k + 1) >= 1 - delta - 1e-9  # the posterior probability of H0
+def test_the_count_is_where_the_posterior_of_h0_reaches_one_minus_delta(p, delta):
+    k = samples_for(p, delta)
+    # posterior P(q >= p | k successes) = 1 - p^(k+1), independently of the Bayes-factor code
+    assert 1 - p ** (k + 1) >= 1 - delta - 1e-9
+    assert k == 1 or 1 - p ** k < 1 - delta + 1e-9
+    assert type_one_error_bound(p, bayes_threshold(p, delta)) == pytest.approx(delta)
 
 
 def test_more_confidence_or_less_error_needs_more_samples():
@@ -122,14 +147,20 @@ def test_bloat_factor_and_eps_on_constructed_sets():
     assert bloat_factor(fast, box([[-1.0, 0.0]], [[2.0, 2.0]])) == 2.0  # 2 from the center on x
     assert bloat_factor(box([[1.0, 0.0]], [[1.0, 2.0]]), box([[0.9, 0.0]], [[1.0, 2.0]])) == math.inf
     pairs = [(fast, box([[0.0, -0.5]], [[2.0, 2.0]])), (fast, box([[-0.2, 0.0]], [[2.6, 2.0]]))]
-    cal = calibrate_epsilon(pairs)
+    cal = calibrate_epsilon([[p] for p in pairs])  # two runs of one step each
     assert cal.mu == pytest.approx(1.6) and cal.eps == pytest.approx(1 - 1 / 1.6)
     assert cal.exceed_probability_bound == pytest.approx(1 / 3)
+    # the same two steps as one run: the same eps, but the guarantee counts one run, not two steps
+    one = calibrate_epsilon([pairs])
+    assert one.eps == cal.eps and (one.runs, one.steps) == (1, 2) and one.exceed_probability_bound == 0.5
+    assert one.per_run_mu == [pytest.approx(1.6)] and cal.per_run_mu == [pytest.approx(1.5), pytest.approx(1.6)]
+    with pytest.raises(ValueError, match="no steps"):
+        calibrate_epsilon([pairs, []])
     mu = 1 / (1 - cal.eps)
     assert all(f.bloat(mu).contains(s).all() for f, s in pairs)  # Property 3 on the calibration set
     tighter = 1 / (1 - (cal.eps - 1e-3))
     assert not all(f.bloat(tighter).contains(s).all() for f, s in pairs)  # and it is the smallest
-    assert calibrate_epsilon([(fast, box([[0.5, 0.5]], [[1.5, 1.5]]))]).eps == 0.0
+    assert calibrate_epsilon([[(fast, box([[0.5, 0.5]], [[1.5, 1.5]]))]]).eps == 0.0
 
 
 def test_eps_from_real_fast_and_slow_tubes_holds_on_its_calibration_runs():
@@ -137,7 +168,7 @@ def test_eps_from_real_fast_and_slow_tubes_holds_on_its_calibration_runs():
     fast, slow = ReachModel("fast", 0.9, 0.1), ReachModel("slow", 0.99, 0.01)
     pairs = [(fast(sys, x0, rng=rng, steps=3).tube, slow(sys, x0, rng=rng, steps=3).tube)
              for x0 in rng.uniform(-1, 1, (10, 2))]
-    cal = calibrate_epsilon(pairs)
+    cal = calibrate_epsilon([[p] for p in pairs])
     assert 0 < cal.eps < 1
     assert all(f.bloat(1 / (1 - cal.eps)).contains(s).all() for f, s in pairs)
 

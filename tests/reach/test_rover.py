@@ -31,6 +31,29 @@ def test_the_linearization_matches_the_nonlinear_step_and_brackets_the_uncertain
     assert aug.is_uncertain[2].any() and not aug.is_uncertain[[0, 1, 3]].any()  # only the yaw row is uncertain
 
 
+def test_the_ground_truth_rollouts_are_the_nonlinear_bicycle_under_the_perturbations():
+    x0, plan = np.array([0.0, 0.0, 0.3, 1.5]), np.tile([0.1, 0.4], (15, 1))  # a hard left turn for 3 s
+    exact = Bicycle(yaw_uncertainty=0.0, yaw_drift=0.0)
+    roll = exact.rollouts(x0, plan, np.random.default_rng(0), 3)
+    x = x0
+    for t, u in enumerate(plan):  # without perturbations every rollout is the nominal nonlinear trajectory
+        np.testing.assert_allclose(roll[:, t], np.tile(x, (3, 1)), atol=1e-12)
+        x = exact.step(x, u)
+    m = Bicycle()
+    many = m.rollouts(x0, plan, np.random.default_rng(1), 20_000)
+    # the heading after 3 s spans the gain range [1 - w, 1 + w] plus the accumulated drift
+    yaw_end = many[:, -1, 2] - x0[2]
+    nominal = exact.rollouts(x0, plan, np.random.default_rng(0), 1)[0, -1, 2] - x0[2]
+    assert yaw_end.min() < nominal * (1 - 0.15) and yaw_end.max() > nominal * (1 + 0.15)
+    assert yaw_end.min() > nominal * (1 - m.yaw_uncertainty) - 15 * m.dt * m.yaw_drift - 1e-9
+    # a frozen linearization about the start cannot follow a 3 s turn: the truth leaves its nominal line
+    A, B, c = m.jacobians(x0, plan[0])
+    xl = x0.copy()
+    for u in plan:
+        xl = A @ xl + B @ u + c
+    assert np.hypot(*(xl[:2] - many[:, -1, :2].mean(axis=0))) > 0.5
+
+
 @pytest.mark.parametrize("waypoints, max_cte", [
     ([(0.0, 0.0), (10.0, 0.0), (20.0, 0.0), (30.0, 0.0)], 0.01),            # straight
     ([(0.0, 0.0), (10.0, 0.0), (18.0, 6.0), (22.0, 15.0), (22.0, 25.0)], 0.1),  # a 90-degree curve
@@ -93,8 +116,13 @@ def test_a_short_scenario_run_the_selector_is_safe_and_cheaper(tmp_path, capsys)
     terrain = generate_terrain(size=(60.0, 50.0), craters=[Crater(30.0, 25.0, 8.0, 4.0)], seed=3, beta=4.0, relief=2.0)
     np.save(tmp_path / "dem.npy", terrain.height)
     routes = {"far": [[4.0, 4.0], [20.0, 5.0], [35.0, 4.0]], "near": [[8.0, 16.0], [14.0, 8.0], [26.0, 6.0]]}
+    # eps from routes of their own (out of sample), not from the routes it is evaluated on
+    cal = {"cal-a": [[4.0, 46.0], [20.0, 44.0], [35.0, 46.0]], "cal-b": [[52.0, 34.0], [46.0, 42.0], [38.0, 44.0]],
+           "cal-c": [[56.0, 4.0], [50.0, 12.0], [44.0, 14.0]]}
     (tmp_path / "routes.json").write_text(json.dumps(routes))
+    (tmp_path / "cal.json").write_text(json.dumps(cal))
     rc = main(["--dem", str(tmp_path / "dem.npy"), "--dem-resolution", "0.5", "--routes", str(tmp_path / "routes.json"),
+               "--calibration-routes", str(tmp_path / "cal.json"),
                "--gt-samples", "2000", "--horizon", "10", "--out", str(tmp_path / "out")])
     printed = capsys.readouterr()
     assert rc == 0, printed.err
@@ -105,6 +133,8 @@ def test_a_short_scenario_run_the_selector_is_safe_and_cheaper(tmp_path, capsys)
     assert tot["selector"]["compute_s"] < tot["slow"]["compute_s"]
     assert tot["oracle"]["slow_calls"] <= tot["selector"]["slow_calls"]
     assert 0 <= rep["eps"] < 1
+    assert rep["calibration"]["runs"] == 3 and rep["calibration"]["exceed_probability_bound"] == 0.25
+    assert "calibration routes" in printed.out and "in-sample" not in printed.err
     for f in ("routes.png", "fig4_far.png", "fig4_near.png"):
         assert (tmp_path / "out" / f).stat().st_size > 20_000
     assert "collisions (slow / truth)" in printed.out

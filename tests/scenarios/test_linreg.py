@@ -4,6 +4,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from scenarios import linreg_cli
 from scenarios.linreg import (
@@ -13,9 +15,11 @@ from scenarios.linreg import (
     leverage_coreset,
     leverage_scores,
     parse_placement,
+    readings_of_an_improvement,
     run,
 )
-from selector import LinearRegressionBound, squared_l2
+from selector import Costs, LinearRegressionBound, RewardWeights, make_policy, squared_l2
+from selector.benchmark import score_actions
 
 
 def test_leverage_scores_sum_to_rank_and_lie_in_unit_interval():
@@ -89,7 +93,9 @@ def test_small_coreset_run_orders_oracle_then_selector_then_best_baseline():
     assert 0 <= h["gap_to_oracle"] < 0.15
     # a real coreset errs on both sides of the slow output, so Eq. coresetLR fails on most inputs
     assert res.measured["share_one_sided_relation_holds"] < 0.1
-    assert res.measured["epsilon_two_sided_at_delta"] == pytest.approx(res.calibration.epsilon, rel=1e-3)
+    # the shipped epsilon is the conformal rank: at or just above the empirical (1 - delta) quantile
+    q = res.measured["epsilon_two_sided_at_delta"]
+    assert q - 1e-12 <= res.calibration.epsilon <= q * 1.01
 
 
 def test_budget_rate_holds_in_the_benchmark():
@@ -100,11 +106,58 @@ def test_budget_rate_holds_in_the_benchmark():
     assert res.summaries[name]["total_reward_mean"] > res.summaries["fast"]["total_reward_mean"]
 
 
-def test_paper_comparison_ceiling_is_the_cost_ratio():
+_PAPER_W = RewardWeights(alpha=1.0, beta=0.003)
+_PAPER_COSTS = Costs(c_fast=1.0, c_slow=2.5)
+
+
+def _totals(y_fast, y_slow, actions_by_policy, reference="slow", y_true=None):
+    return {name: float(score_actions(name, a, y_fast, y_slow, _PAPER_COSTS, _PAPER_W, y_true=y_true,
+                                      reference=reference).reward.sum())
+            for name, a in actions_by_policy.items()}
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), scale=st.floats(1e-4, 10.0), p=st.floats(0.0, 1.0))
+def test_no_policy_beats_a_baseline_by_100_percent_under_the_standard_reading(seed, scale, p):
+    rng = np.random.default_rng(seed)
+    n = 200
+    y_slow = rng.uniform(0, 1, (n, 4))
+    y_fast = y_slow + scale * rng.standard_normal((n, 4))
+    y_true = y_slow + scale * rng.standard_normal((n, 4))
+    acts = {"fast": np.zeros(n), "slow": np.ones(n), "random": (rng.random(n) < 0.5) * 1.0,
+            "sel": (rng.random(n) < p) * 1.0}
+    for reference in ("slow", "true"):
+        tot = _totals(y_fast, y_slow, acts, reference, y_true)
+        r = readings_of_an_improvement(tot, "sel", c_fast=1.0, c_slow=2.5)
+        assert all(v < r["standard_bound"] for v in r["standard"].values())
+        if reference == "slow":  # Slow has loss 0 against itself: the selector-relative ceiling holds
+            assert r["selector_relative"]["slow"] <= r["selector_relative_ceiling"]["slow"] + 1e-12
+    assert r["selector_relative_ceiling"] == {"fast": None, "slow": pytest.approx(2.5), "random": None}
+
+
+def test_against_fast_the_selector_relative_reading_has_no_ceiling():
+    # Property 1 at the far placement, outputs in [0.95, 1]^4: the gap (about 0.038) exceeds lambda * c_slow
+    # (0.0075) on every input, so the bound-based selector calls Slow every time
+    rng = np.random.default_rng(0)
+    y_slow = rng.uniform(0.95, 1.0, (5000, 4))
+    y_fast = y_slow * 1.1
+    sel = make_policy("selector", estimator=LinearRegressionBound(0.1))
+    acts = {"fast": np.zeros(len(y_fast)), "slow": np.ones(len(y_fast)), "random": rng.random(len(y_fast)) < 0.5,
+            "selector:lr_bound": sel.actions(y_fast, 2.5, _PAPER_W)}
+    tot = _totals(y_fast, y_slow, {k: np.asarray(v, dtype=float) for k, v in acts.items()})
+    r = readings_of_an_improvement(tot, "selector:lr_bound", c_fast=1.0, c_slow=2.5)
+    assert r["selector_relative"]["fast"] == pytest.approx(2.91, abs=0.02)  # past the 250% of the Slow reading
+    assert r["standard"]["fast"] == pytest.approx(0.745, abs=0.01)  # the standard reading stays below 100%
+
+
+def test_the_printed_explanation_states_the_readings_of_the_run(capsys):
     res = run(LinRegConfig(trials=1, steps=1000, n_train=2000, n_calibration=1000))
+    text = linreg_cli._explain(res)
     pc = res.paper_comparison
-    assert pc["ceiling_of_slow_relative_to_selector"] == pytest.approx(2.5)
-    assert pc["slow_benchmark_relative_to_selector"] <= 2.5
+    assert f"{100 * pc['standard']['slow']:+.1f}% vs slow" in text
+    assert f"{100 * pc['selector_relative']['slow']:+.1f}% vs slow (ceiling 250.0%)" in text
+    assert "vs fast (no ceiling)" in text
+    assert "below 100%" in text and "(R_sel - R_B)/|R_sel|" in text
 
 
 def test_placement_parsing():
@@ -133,7 +186,9 @@ def test_cli_writes_report_and_figures(tmp_path, capsys):
     summary = json.loads((tmp_path / "linreg_summary.json").read_text())
     assert set(summary) == {"paper-uniform", "coreset"}
     pol = summary["coreset"]["policies"]
-    assert {"fast", "slow", "random", "oracle", "selector:lr_bound", "selector:empirical"} <= set(pol)
+    assert {"fast", "slow", "random", "oracle", "selector:empirical"} <= set(pol)
+    # Eq. offPolLR is not a bound under the coreset's two-sided relation: it is not run there
+    assert "selector:lr_bound" not in pol and "selector:lr_bound" in summary["paper-uniform"]["policies"]
     for tag in ("paper-uniform", "coreset"):
         for fig in ("fig2_cumulative_reward", "fig3_cost_vs_loss"):
             png = tmp_path / f"{fig}_{tag}.png"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
@@ -61,7 +62,10 @@ def test_score_actions_hand_computed(name):
 def test_oracle_policy_reproduces_the_hand_computed_oracle():
     a = OraclePolicy("slow").actions(Y_FAST, COSTS.c_slow, W, y_slow=Y_SLOW)
     np.testing.assert_array_equal(a, ACTIONS["oracle"])
-    assert max(TOTALS.values()) == TOTALS["oracle"]
+    # and no action sequence at all scores more: every one of the 2^n, scored by the benchmark's code
+    best = max(score_actions("any", np.array(seq), Y_FAST, Y_SLOW, COSTS, W).reward.sum()
+               for seq in itertools.product((0, 1), repeat=len(Y_FAST)))
+    assert score_actions("oracle", a, Y_FAST, Y_SLOW, COSTS, W).reward.sum() == pytest.approx(best)
 
 
 def test_score_actions_with_ground_truth_reference():
@@ -193,14 +197,13 @@ def test_headline_variants():
         headline({"oracle": -1.0, "sel": -2.0}, "sel")
 
 
-def test_lr_selector_close_to_oracle_on_the_paper_setting():
-    """Section 4.1: y_fast in [y_slow, (1 + eps) y_slow], eps = 0.1, c_fast = 1, c_slow = 2.5, alpha = 1,
-    beta = 0.003. With y_fast near the top of the interval the bound is tight: Eq. offPolLR beats every
-    realizable baseline and comes within 1% of the oracle."""
+def _lr_setting(u_low: float):
+    """Section 4.1's costs and weights (c_fast = 1, c_slow = 2.5, alpha = 1, beta = 0.003), y_fast =
+    y_slow * (1 + 0.1 U) with U uniform on [u_low, 1]: the paper's Property 1 with eps = 0.1."""
     rng = np.random.default_rng(0)
     n = 20_000
     y_slow = rng.uniform(0.0, 1.0, size=(n, 4))
-    y_fast = y_slow * (1.0 + 0.1 * rng.uniform(0.8, 1.0, size=(n, 4)))
+    y_fast = y_slow * (1.0 + 0.1 * rng.uniform(u_low, 1.0, size=(n, 4)))
     costs, w = Costs(c_fast=1.0, c_slow=2.5), RewardWeights(alpha=1.0, beta=0.003)
     lf, ls = stream_losses(y_fast, y_slow)
     actions = {
@@ -212,7 +215,23 @@ def test_lr_selector_close_to_oracle_on_the_paper_setting():
     }
     totals = {k: float(score_actions(k, a, y_fast, y_slow, costs, w, loss_fast=lf, loss_slow=ls).reward.sum())
               for k, a in actions.items()}
-    h = headline(totals, "selector")
+    return headline(totals, "selector"), {k: float(a.mean()) for k, a in actions.items()}
+
+
+def test_on_the_paper_setting_the_lr_bound_is_loose_and_the_selector_loses_to_fast():
+    """U uniform on [0, 1], the setting of Section 4.1: the bound is the gap at U = 1, about three times the
+    expected gap, so the bound-based selector offloads most inputs where the oracle offloads a sixth, and
+    loses to Fast (the README's -36% over 10^5 steps; here about -26%)."""
+    h, share = _lr_setting(0.0)
+    assert h.best_baseline == "fast"
+    assert -0.35 < h.improvement_over_best_baseline < -0.15
+    assert share["selector"] > 0.7 and 0.1 < share["oracle"] < 0.25
+
+
+def test_with_fast_outputs_near_the_far_end_the_lr_bound_is_tight_and_the_selector_near_the_oracle():
+    """U uniform on [0.8, 1]: the bound is nearly the realized gap, so Eq. offPolLR beats every realizable
+    baseline and comes within 1% of the oracle."""
+    h, share = _lr_setting(0.8)
     assert h.best_baseline == "slow"
     assert h.improvement_over_best_baseline > 0.03
     assert 0 <= h.gap_to_oracle < 0.01

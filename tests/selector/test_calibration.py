@@ -78,20 +78,38 @@ def test_per_sample_epsilon_unknown_relation():
 def test_fit_epsilon_ranks_hand_computed():
     y_slow = np.ones(10)
     y_fast = 1.0 + np.arange(1, 11) / 100.0  # per-sample eps 0.01 .. 0.10
-    assert fit_epsilon(y_fast, y_slow, 0.0) == pytest.approx(0.10)
-    assert fit_epsilon(y_fast, y_slow, 0.1) == pytest.approx(0.09)  # ceil(0.9 * 10) = 9th
-    assert fit_epsilon(y_fast, y_slow, 0.25) == pytest.approx(0.08)  # ceil(7.5) = 8th
-    assert fit_epsilon(y_fast, y_slow, 0.95) == pytest.approx(0.01)  # ceil(0.5) = 1st
-    assert fit_epsilon(y_fast, y_slow, 0.1, finite_sample=True) == pytest.approx(0.10)  # ceil(9.9) = 10th
-    assert fit_epsilon(y_fast, y_slow, 0.5, finite_sample=True) == pytest.approx(0.06)  # ceil(5.5) = 6th
-    assert fit_epsilon(y_fast, y_slow, 0.05, finite_sample=True) == math.inf  # ceil(10.45) = 11 > n
+    emp = dict(finite_sample=False)  # the empirical quantile: ceil((1 - delta) n)
+    assert fit_epsilon(y_fast, y_slow, 0.0, **emp) == pytest.approx(0.10)
+    assert fit_epsilon(y_fast, y_slow, 0.1, **emp) == pytest.approx(0.09)  # ceil(0.9 * 10) = 9th
+    assert fit_epsilon(y_fast, y_slow, 0.25, **emp) == pytest.approx(0.08)  # ceil(7.5) = 8th
+    assert fit_epsilon(y_fast, y_slow, 0.95, **emp) == pytest.approx(0.01)  # ceil(0.5) = 1st
+    # the default is the conformal rank ceil((1 - delta)(n + 1)), the one with a guarantee
+    assert fit_epsilon(y_fast, y_slow, 0.1) == pytest.approx(0.10)  # ceil(9.9) = 10th
+    assert fit_epsilon(y_fast, y_slow, 0.5) == pytest.approx(0.06)  # ceil(5.5) = 6th
+    assert fit_epsilon(y_fast, y_slow, 0.05) == math.inf  # ceil(10.45) = 11 > n
+    assert fit_epsilon(y_fast, y_slow, 0.0) == math.inf  # no sample size guarantees probability 1
+
+
+def test_the_default_epsilon_keeps_its_promise_on_fresh_pairs():
+    # For exchangeable pairs, a fresh pair falls at or below the k-th smallest of n calibration epsilons with
+    # probability k / (n + 1). At n = 10, delta = 0.25 the default rank is ceil(0.75 * 11) = 9 (coverage
+    # 9/11 = 0.82 >= 0.75); the empirical quantile's rank ceil(0.75 * 10) = 8 covers only 8/11 = 0.73.
+    rng = np.random.default_rng(0)
+    delta, n, draws = 0.25, 10, 10_000
+    eps = rng.exponential(size=(draws, n + 1))
+    ones = np.ones(n)
+    cover = {fs: np.mean([row[n] <= fit_epsilon(1.0 + row[:n], ones, delta, finite_sample=fs) for row in eps])
+             for fs in (True, False)}
+    assert cover[True] >= 1 - delta  # 0.818 expected, 7 standard errors above 0.75
+    assert cover[True] == pytest.approx(9 / 11, abs=0.015)
+    assert cover[False] == pytest.approx(8 / 11, abs=0.015) and cover[False] < 1 - delta
 
 
 def test_fit_epsilon_plain_rank_tolerates_float_rounding():
     y_slow = np.ones(100)
     y_fast = 1.0 + np.arange(1, 101) / 1000.0  # per-sample eps 0.001 .. 0.100
     assert (1 - 0.41) * 100 > 59  # 59.00000000000001 in floating point
-    assert fit_epsilon(y_fast, y_slow, 0.41) == pytest.approx(0.059)  # the 59th smallest, not the 60th
+    assert fit_epsilon(y_fast, y_slow, 0.41, finite_sample=False) == pytest.approx(0.059)  # the 59th, not the 60th
 
 
 @pytest.mark.parametrize("delta", [-0.01, 1.0, 1.5])
@@ -102,35 +120,36 @@ def test_fit_epsilon_rejects_bad_delta(delta):
 
 def test_fit_epsilon_two_sided_on_constructed_data():
     y_fast, y_slow, u, bad = _constructed("two_sided")
-    eps = fit_epsilon(y_fast, y_slow, 0.05)
+    eps = fit_epsilon(y_fast, y_slow, 0.05, finite_sample=False)
     good = np.setdiff1d(np.arange(N), bad)
     assert eps == pytest.approx(np.abs(u[good]).max(), rel=1e-9)
     assert 0.09 < eps <= 0.1 + 1e-12
     # asking for 96% coverage must reach into the 5% of large errors
-    assert fit_epsilon(y_fast, y_slow, 0.04) >= 0.3 - 1e-12
+    assert fit_epsilon(y_fast, y_slow, 0.04, finite_sample=False) >= 0.3 - 1e-12
     # the finite-sample rank ceil(0.95 * 1001) = 951 is one past the good rows
     assert fit_epsilon(y_fast, y_slow, 0.05, finite_sample=True) >= 0.3 - 1e-12
     eps_sorted = np.sort(per_sample_epsilon(y_fast, y_slow))
     assert fit_epsilon(y_fast, y_slow, 0.06, finite_sample=True) == eps_sorted[941 - 1]  # ceil(0.94 * 1001)
-    assert fit_epsilon(y_fast, y_slow, 0.06) == eps_sorted[940 - 1]  # ceil(0.94 * 1000)
+    assert fit_epsilon(y_fast, y_slow, 0.06, finite_sample=False) == eps_sorted[940 - 1]  # ceil(0.94 * 1000)
     # the one-sided relation does not hold on errors of both signs
-    assert fit_epsilon(y_fast, y_slow, 0.05, relation="one_sided") == math.inf
+    assert fit_epsilon(y_fast, y_slow, 0.05, relation="one_sided", finite_sample=False) == math.inf
 
 
 def test_fit_epsilon_one_sided_on_constructed_data():
     y_fast, y_slow, u, bad = _constructed("one_sided")
     good = np.setdiff1d(np.arange(N), bad)
-    eps = fit_epsilon(y_fast, y_slow, 0.05, relation="one_sided")
+    eps = fit_epsilon(y_fast, y_slow, 0.05, relation="one_sided", finite_sample=False)
     assert eps == pytest.approx(u[good].max(), rel=1e-9)
     assert 0.09 < eps <= 0.1 + 1e-12
-    assert fit_epsilon(y_fast, y_slow, 0.0, relation="one_sided") == pytest.approx(u.max(), rel=1e-9)
+    eps_all = fit_epsilon(y_fast, y_slow, 0.0, relation="one_sided", finite_sample=False)
+    assert eps_all == pytest.approx(u.max(), rel=1e-9)
     # a one-sided fit is also a two-sided one, with the same eps
-    assert fit_epsilon(y_fast, y_slow, 0.05) == pytest.approx(eps)
+    assert fit_epsilon(y_fast, y_slow, 0.05, finite_sample=False) == pytest.approx(eps)
     # flip the bad rows below y_slow: they leave the one-sided relation entirely
     y_fast2 = y_fast.copy()
     y_fast2[bad] = y_slow[bad] * 0.95
-    assert fit_epsilon(y_fast2, y_slow, 0.05, relation="one_sided") == pytest.approx(eps)
-    assert fit_epsilon(y_fast2, y_slow, 0.04, relation="one_sided") == math.inf
+    assert fit_epsilon(y_fast2, y_slow, 0.05, relation="one_sided", finite_sample=False) == pytest.approx(eps)
+    assert fit_epsilon(y_fast2, y_slow, 0.04, relation="one_sided", finite_sample=False) == math.inf
 
 
 def test_fit_epsilon_finite_sample_rank_is_exact():
@@ -145,18 +164,22 @@ def test_fit_epsilon_finite_sample_rank_is_exact():
 def test_calibrate_on_constructed_data():
     y_fast, y_slow, u, bad = _constructed("two_sided")
     cal = calibrate(y_fast, y_slow, delta=0.05)
-    assert cal.epsilon == pytest.approx(fit_epsilon(y_fast, y_slow, 0.05))
-    assert cal.delta == 0.05 and cal.relation == "two_sided" and cal.finite_sample is False
+    # the default rank ceil(0.95 * 1001) = 951 is the smallest of the 50 large errors (each bad row's eps is
+    # its one large coordinate); the empirical rank 950 is the largest of the 950 small ones
+    assert cal.epsilon == pytest.approx(np.abs(u[bad]).max(axis=1).min(), rel=1e-12)
+    good = np.setdiff1d(np.arange(N), bad)
+    assert calibrate(y_fast, y_slow, delta=0.05, finite_sample=False).epsilon == pytest.approx(np.abs(u[good]).max())
+    assert cal.delta == 0.05 and cal.relation == "two_sided" and cal.finite_sample is True
     assert cal.n_samples == N and cal.output_dim == M_DIM
-    assert cal.share_within_epsilon == pytest.approx(0.95)
+    assert cal.share_within_epsilon == pytest.approx(0.951)  # the 950 small errors and the smallest large one
     assert cal.M_source == "observed_max"
     assert cal.M == pytest.approx(squared_l2(y_fast, y_slow).max())
     assert cal.table is not None and cal.table.feature == "sq_norm" and cal.table.target == "lemma1"
     assert sum(cal.table.counts) == N and min(cal.table.counts) >= 20 and len(cal.table.values) <= 16
     assert all(b >= a - 1e-15 for a, b in zip(cal.table.values, cal.table.values[1:], strict=False))
 
-    lr = cal.estimator("lr_bound")
-    assert isinstance(lr, LinearRegressionBound) and lr.epsilon == cal.epsilon
+    with pytest.raises(CalibrationError, match="one-sided relation of Eq. coresetLR holds on every input"):
+        cal.estimator("lr_bound")  # a two-sided epsilon in Eq. offPolLR's eps^2/(1+eps)^2 is not a bound
     dnn = cal.estimator("dnn_bound")
     assert isinstance(dnn, DNNBound) and (dnn.epsilon, dnn.delta, dnn.M) == (cal.epsilon, 0.05, cal.M)
     emp = cal.estimator("empirical")
@@ -165,7 +188,7 @@ def test_calibrate_on_constructed_data():
         cal.estimator("magic")
 
     text = cal.summary()
-    assert "95.00% of 1000 samples" in text and "observed max" in text and "two_sided" in text
+    assert "95.10% of 1000 samples" in text and "observed max" in text and "two_sided" in text
 
 
 def test_calibrate_finite_sample_and_one_sided():
@@ -174,6 +197,22 @@ def test_calibrate_finite_sample_and_one_sided():
     assert cal.finite_sample is True and cal.relation == "one_sided"
     assert cal.epsilon >= 0.3 - 1e-12  # rank 951 of 1000: one of the large errors
     assert cal.share_within_epsilon == pytest.approx(0.951)
+
+
+def test_lr_bound_only_under_its_premise_and_then_it_bounds_every_gap():
+    y_fast, y_slow, _, _ = _constructed("one_sided")
+    cal = calibrate(y_fast, y_slow, delta=0.0, relation="one_sided", finite_sample=False)  # Property 1 by construction
+    lr = cal.estimator("lr_bound")
+    assert isinstance(lr, LinearRegressionBound) and lr.epsilon == cal.epsilon
+    assert (squared_l2(y_fast, y_slow) <= lr.estimate(y_fast) + 1e-15).all()
+    # a two-sided epsilon plugged into the same formula misses real gaps: what the refusal prevents
+    yf2, ys2, _, _ = _constructed("two_sided")
+    two = calibrate(yf2, ys2, delta=0.0, finite_sample=False)
+    assert (squared_l2(yf2, ys2) > LinearRegressionBound(two.epsilon).estimate(yf2)).any()
+    assert (squared_l2(yf2, ys2) <= two.estimator("dnn_bound").estimate(yf2) + 1e-15).all()
+    for bad in (two, calibrate(y_fast, y_slow, delta=0.05, relation="one_sided")):
+        with pytest.raises(CalibrationError, match="use dnn_bound"):
+            bad.estimator("lr_bound")
 
 
 def test_calibrate_with_physical_bound():

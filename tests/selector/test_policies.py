@@ -31,7 +31,6 @@ from selector import (
     make_policy,
     register_policy,
     score_actions,
-    squared_l2,
 )
 from selector import policies as policies_module
 
@@ -356,6 +355,11 @@ def test_oracle_is_never_beaten(stream, alpha, beta, eps, delta, M, p, seed, ref
         assert oracle.reward.sum() >= other.reward.sum() - n * tol
 
 
-def test_oracle_gap_matches_squared_l2():
-    y_fast, y_slow, y_true = _stream(20)
-    np.testing.assert_allclose(OraclePolicy("slow").gaps(y_fast, y_slow, None), squared_l2(y_fast, y_slow))
+def test_oracle_gaps_hand_computed_for_both_references():
+    y_fast = np.array([[1.0, 2.0], [0.5, 0.0]])
+    y_slow = np.array([[0.0, 0.0], [0.5, 1.0]])
+    y_true = np.array([[1.0, 1.0], [0.5, 0.0]])
+    # Lemma 1: ||y_fast - y_slow||^2
+    np.testing.assert_allclose(OraclePolicy("slow").gaps(y_fast, y_slow, None), [5.0, 1.0])
+    # Theorem 1: ||y_fast - y_true||^2 - ||y_slow - y_true||^2 (negative where the slow answer is worse)
+    np.testing.assert_allclose(OraclePolicy("true").gaps(y_fast, y_slow, y_true), [1.0 - 2.0, 0.0 - 1.0])

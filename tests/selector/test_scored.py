@@ -14,6 +14,7 @@ from selector import (
     Calibration,
     CalibrationError,
     ConfigError,
+    DNNBound,
     RewardWeights,
     calibrate,
     make_policy,
@@ -121,7 +122,7 @@ def test_a_target_share_is_recorded_and_still_stops_while_unreachable(cal):
     down = policy.decide([0.0, 0.0], math.inf, W, scores={"gap_head": -2.0})
     assert down.model == "fast" and down.target_share == 0.3
     with pytest.raises(ConfigError, match="target_share"):
-        make_policy("selector", estimator=cal.estimator("lr_bound"), target_share=0.3)
+        make_policy("selector", estimator=DNNBound(0.1, 0.05, 1.0), target_share=0.3)  # a bound has no quantiles
     with pytest.raises(ConfigError, match="target_share"):
         make_policy("selector", estimator=cal.estimator("empirical"), target_share=1.5)
 
