@@ -98,13 +98,21 @@ with testbed() as tb:
 @root
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_sigterm_and_ctrl_c_tear_the_testbed_down(sig):
-    p = subprocess.Popen([sys.executable, "-c", SCRIPT, "wait"], stdout=subprocess.PIPE, text=True)
-    assert p.stdout is not None
-    n = int(p.stdout.readline())
-    assert leftovers(n)["namespaces"]
-    p.send_signal(sig)
-    p.wait(timeout=30)
-    assert leftovers(n) == {"namespaces": [], "links": []}
+    # A job started in the background by a shell without job control inherits SIGINT ignored, and Python
+    # then installs no KeyboardInterrupt handler: give the child the disposition of a terminal's foreground.
+    p = subprocess.Popen([sys.executable, "-c", SCRIPT, "wait"], stdout=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        assert p.stdout is not None
+        n = int(p.stdout.readline())
+        assert leftovers(n)["namespaces"]
+        p.send_signal(sig)
+        p.wait(timeout=30)
+        assert leftovers(n) == {"namespaces": [], "links": []}
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
 @root
