@@ -28,7 +28,7 @@ from selector import make_policy
 from selector.estimators import LossGapEstimator
 from selector.features import Scores
 
-__all__ = ["BloatedReachGap", "TubeCodec", "nav_loss", "reach_policies"]
+__all__ = ["BloatedReachGap", "TubeCodec", "nav_loss", "reach_policies", "verdict_loss"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,16 @@ def nav_loss(rows: ArrayLike, unsafe: Unsafe, codec: TubeCodec, *, mu: float = 1
         if meets(t.bloat(mu) if mu != 1.0 else t, unsafe, codec.position):
             out[i] = np.inf
     return out
+
+
+def verdict_loss(meets_unsafe: ArrayLike, slow_meets_unsafe: ArrayLike) -> NDArray[np.float64]:
+    """``inf`` where a set's verdict (does it meet ``U``) differs from the slow set's, else 0 (module docstring).
+
+    >>> verdict_loss([True, False, True, False], [False, False, True, True]).tolist()
+    [inf, 0.0, 0.0, inf]
+    """
+    a, b = np.asarray(meets_unsafe, dtype=bool), np.asarray(slow_meets_unsafe, dtype=bool)
+    return np.where(a != b, np.inf, 0.0)
 
 
 @dataclass(frozen=True)
@@ -104,15 +114,16 @@ class BloatedReachGap:
 def reach_policies(eps: float, unsafe: Unsafe, codec: TubeCodec, *, seed: int = 0) -> dict[str, Any]:
     """Fast, Slow, Random, Selector (Eq. offPolRS) and Oracle, from the selector library's registry.
 
-    The oracle knows both tubes and calls the slow model exactly when that lowers the loss of Eq.
-    loss_nav: when the bloated fast set meets ``U`` and the slow set does not.
+    The oracle knows both tubes and calls the slow model exactly when that lowers the loss
+    (:func:`verdict_loss`): when the bloated fast set's verdict differs from the slow set's (a false alarm
+    it would raise, or an unsafe step it would certify).
     """
     mu = 1.0 / (1.0 - eps)
     estimator: LossGapEstimator = BloatedReachGap(eps, unsafe, codec)  # typed: mypy checks the protocol
 
     def gap(y_fast: Any, y_slow: Any, y_true: Any) -> Any:
-        with np.errstate(invalid="ignore"):  # inf - inf: both sets meet U, the call gains nothing (NaN -> 0)
-            return nav_loss(y_fast, unsafe, codec, mu=mu) - nav_loss(y_slow, unsafe, codec)
+        fast = np.isinf(nav_loss(y_fast, unsafe, codec, mu=mu))
+        return verdict_loss(fast, np.isinf(nav_loss(y_slow, unsafe, codec)))  # the slow set's own loss is 0
 
     return {
         "fast": make_policy("fast"),

@@ -7,12 +7,16 @@ State ``x = (px, py, yaw, v)``, input ``u = (a, steer)``, wheelbase ``L``, step 
 
 ``g`` is the yaw-rate gain, 1 for the nominal model. The uncertainty of the scenario is a bounded
 perturbation of the yaw dynamics: the gain ``g`` in ``[1 - w, 1 + w]`` and an additive yaw-rate
-disturbance in ``[-b, b]`` (slip on loose soil, a slope pushing the heading).
+disturbance in ``[-b, b]`` (slip on loose soil, a slope pushing the heading), both unknown but held over
+the horizon that a reachable tube certifies. :class:`PerturbedBicycle` samples the nonlinear step under
+them (the tubes of the scenario, and its ground truth).
 
 **Linearization.** About ``(xb, ub)`` the step is ``x+ = A x + B u + c`` with the Jacobians ``A``, ``B`` and
 ``c = f(xb, ub) - A xb - B ub``. For reachability the affine term rides as a third input fixed at 1, so the
 step is the uncertain linear system ``x+ = Lambda_A x + Lambda_B [a, steer, 1]`` of
-:mod:`reach.intervals`, the entries of the yaw row scaled by ``[1 - w, 1 + w]``.
+:mod:`reach.intervals`, the entries of the yaw row scaled by ``[1 - w, 1 + w]``: the paper's local
+approximation (``--dynamics linearized`` of the scenario). Frozen over a 3 s turn it drifts from the
+nonlinear trajectory by meters, which only the independent scaling of every entry hides.
 
 **MPC.** Linear time-varying MPC on the deviation from the reference, linearized along the reference: for
 a horizon of ``N`` steps, minimize ``sum dx_k' Q dx_k + du_k' R du_k`` (plus ``Qf`` at the end) subject to
@@ -32,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from reach.intervals import IntervalMatrix, UncertainLinearSystem
 
-__all__ = ["MPC", "Bicycle", "Path", "reference_path", "track"]
+__all__ = ["MPC", "Bicycle", "Path", "PerturbedBicycle", "reference_path", "track"]
 
 
 def wrap(a: ArrayLike) -> Any:
@@ -57,26 +61,11 @@ class Bicycle:
 
     def rollouts(self, x0: ArrayLike, controls: ArrayLike, rng: np.random.Generator, k: int) -> NDArray[np.float64]:
         """``k`` trajectories of the *nonlinear* bicycle from ``x0`` under ``controls`` ``(T, 2)``, shape
-        ``(k, T+1, 4)``: each with its own yaw-rate gain, uniform in ``[1 - w, 1 + w]`` and held over the
-        horizon, and a yaw-rate disturbance uniform in ``[-b, b]`` drawn afresh at every step (slip varies
-        along the way). This is the ground truth the linearized interval system approximates."""
+        ``(k, T+1, 4)``, each under its own perturbation (:class:`PerturbedBicycle`)."""
         if k < 1:
             raise ValueError("k must be >= 1")
-        u = np.asarray(controls, dtype=float).reshape(-1, 2)
-        T, dt, L = u.shape[0], self.dt, self.wheelbase
-        w, b = self.yaw_uncertainty, self.yaw_drift
-        gain = rng.uniform(1 - w, 1 + w, k)
-        drift = rng.uniform(-b, b, (k, T))
-        out = np.empty((k, T + 1, 4))
-        x = np.broadcast_to(np.asarray(x0, dtype=float), (k, 4)).copy()
-        out[:, 0] = x
-        for t in range(T):
-            a, d = u[t]
-            px, py, yaw, v = x.T
-            x = np.column_stack([px + dt * v * np.cos(yaw), py + dt * v * np.sin(yaw),
-                                 yaw + dt * (gain * v * math.tan(d) / L + drift[:, t]), v + dt * a])
-            out[:, t + 1] = x
-        return out
+        model = PerturbedBicycle(self)
+        return model.propagate(model.sample(rng, k), x0, controls)
 
     def jacobians(self, xb: ArrayLike, ub: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                                                 NDArray[np.float64]]:
@@ -115,6 +104,50 @@ class Bicycle:
         b_lo[2, 2] -= self.dt * self.yaw_drift
         b_hi[2, 2] += self.dt * self.yaw_drift
         return UncertainLinearSystem(IntervalMatrix(a_lo, a_hi), IntervalMatrix(b_lo, b_hi))
+
+
+@dataclass(frozen=True)
+class PerturbedBicycle:
+    """The rover's uncertain dynamics as sampled dynamics: the nonlinear bicycle under the perturbation.
+
+    A sample is one perturbation ``(g, b)``: the yaw-rate gain ``g`` uniform in ``[1 - w, 1 + w]`` and the
+    yaw-rate disturbance ``b`` uniform in ``[-b_max, b_max]``, both held over the horizon (unknown but fixed
+    over the 3 s certified, as the uncertain parameter of the paper's Example 1: a soil's slip, a slope
+    pushing the heading). :meth:`propagate` runs the nonlinear step under each. It has the ``sample`` and
+    ``propagate`` of :class:`reach.intervals.UncertainLinearSystem`, so the statistical tubes of
+    :mod:`reach.statistical` take either: this one has no linearization error, so a tube of it misses the
+    true spread only by its sampling (the fast tube's ``p = 0.95`` leaves room for that), where the
+    linearized interval system, frozen over a 3 s turn, turns less than the bicycle and misses most of the
+    true spread (its independent entries make it wider, which hides that on gentle routes).
+    """
+
+    model: Bicycle
+
+    def sample(self, rng: np.random.Generator, k: int) -> NDArray[np.float64]:
+        """``k`` perturbations ``(g, b)``, shape ``(k, 2)``."""
+        if k < 1:
+            raise ValueError("k must be >= 1")
+        w, b = self.model.yaw_uncertainty, self.model.yaw_drift
+        return np.column_stack([rng.uniform(1 - w, 1 + w, k), rng.uniform(-b, b, k)])
+
+    def propagate(self, params: NDArray[np.float64], x0: ArrayLike, controls: ArrayLike | None = None,
+                  steps: int | None = None) -> NDArray[np.float64]:
+        """States ``(k, T+1, 4)`` under each perturbation of ``params`` ``(k, 2)`` and ``controls`` ``(T, 2)``."""
+        if controls is None:
+            raise ValueError("the bicycle has inputs: give the control sequence")
+        u = np.asarray(controls, dtype=float).reshape(-1, 2)
+        params = np.asarray(params, dtype=float).reshape(-1, 2)
+        k, dt, L = params.shape[0], self.model.dt, self.model.wheelbase
+        gain, drift = params[:, 0], params[:, 1]
+        out = np.empty((k, u.shape[0] + 1, 4))
+        x = np.broadcast_to(np.asarray(x0, dtype=float), (k, 4)).copy()
+        out[:, 0] = x
+        for t, (a, d) in enumerate(u):
+            px, py, yaw, v = x.T
+            x = np.column_stack([px + dt * v * np.cos(yaw), py + dt * v * np.sin(yaw),
+                                 yaw + dt * (gain * v * math.tan(d) / L + drift), v + dt * a])
+            out[:, t + 1] = x
+        return out
 
 
 @dataclass(frozen=True)

@@ -39,15 +39,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from reach.intervals import UncertainLinearSystem
 from reach.sets import BoxTube
 
-__all__ = ["NotConverged", "ReachModel", "ReachResult", "bayes_factor", "bayes_threshold", "samples_for",
-           "statistical_reach", "type_one_error_bound"]
+__all__ = ["NotConverged", "ReachModel", "ReachResult", "SampledDynamics", "bayes_factor", "bayes_threshold",
+           "samples_for", "statistical_reach", "type_one_error_bound"]
 
 
 def bayes_factor(k: int, p: float) -> float:
@@ -91,6 +91,18 @@ def samples_for(p: float, delta: float) -> int:
     return k
 
 
+class SampledDynamics(Protocol):
+    """What a statistical tube needs of a system: draw ``k`` sample dynamics, and the trajectories
+    ``(k, T+1, n)`` of each from ``x0``. :class:`reach.intervals.UncertainLinearSystem` (a sample is a
+    matrix) and :class:`reach.rover.PerturbedBicycle` (a sample is a perturbation of the nonlinear bicycle)
+    are two."""
+
+    def sample(self, rng: np.random.Generator, k: int) -> NDArray[np.float64]: ...
+
+    def propagate(self, samples: NDArray[np.float64], x0: ArrayLike, controls: ArrayLike | None = None,
+                  steps: int | None = None) -> NDArray[np.float64]: ...
+
+
 @dataclass(frozen=True)
 class ReachResult:
     tube: BoxTube
@@ -104,7 +116,7 @@ class NotConverged(RuntimeError):
     """No test passed within ``max_rounds`` (the dynamics spread more than the samples can pin down)."""
 
 
-def statistical_reach(system: UncertainLinearSystem, x0: ArrayLike, *, samples: int, rng: np.random.Generator,
+def statistical_reach(system: SampledDynamics, x0: ArrayLike, *, samples: int, rng: np.random.Generator,
                       controls: ArrayLike | None = None, steps: int | None = None, keep_states: bool = False,
                       max_rounds: int = 100) -> ReachResult:
     """A box tube that passed Jeffreys' test with ``samples`` fresh sampled dynamics (see the module
@@ -143,7 +155,7 @@ class ReachModel:
     def samples(self) -> int:
         return samples_for(self.p, self.delta)
 
-    def __call__(self, system: UncertainLinearSystem, x0: ArrayLike, *, rng: np.random.Generator,
+    def __call__(self, system: SampledDynamics, x0: ArrayLike, *, rng: np.random.Generator,
                  controls: ArrayLike | None = None, steps: int | None = None,
                  keep_states: bool = False) -> ReachResult:
         return statistical_reach(system, x0, samples=self.samples, rng=rng, controls=controls, steps=steps,

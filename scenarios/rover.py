@@ -2,10 +2,13 @@
 
 For each route the rover tracks a cubic-spline reference with MPC on the nonlinear bicycle (its yaw-rate
 gain off nominal, as the uncertainty allows). At every step, before applying the plan, it must certify the
-next ``horizon`` steps: the step is linearized about the current state and input into an uncertain linear
-system (the yaw row's entries in ``[1 - w, 1 + w]`` times nominal, the planned controls appended), and the
-two compute models give statistical tubes of it: fast (confidence ``p = 0.95``, type I error 0.05, 58
-samples per test) and slow (``p = 0.999``, 0.001, 6,904 samples). Both are computed at every step, with
+next ``horizon`` steps under the planned controls, and the two compute models give statistical tubes of
+the uncertain dynamics: fast (confidence ``p = 0.95``, type I error 0.05, 58 samples per test) and slow
+(``p = 0.999``, 0.001, 6,904 samples). The dynamics they sample are, by default (``dynamics="nonlinear"``),
+the nonlinear bicycle under sampled perturbations (:class:`reach.rover.PerturbedBicycle`: gain and yaw-rate
+disturbance per trajectory); with ``dynamics="linearized"``, the paper's local approximation: the step
+linearized about the current state and input into an uncertain linear system (the yaw row's entries in
+``[1 - w, 1 + w]`` times nominal, the planned controls appended). Both are computed at every step, with
 their times measured, so that every policy can be scored on the same steps; each policy is charged only
 for what it would have computed.
 
@@ -16,14 +19,17 @@ the slow model; "Fast, unbloated" relies on the raw fast tube, to show what the 
 **collision** is a safe verdict while the slow tube meets ``U`` (against the slow set) or while any of
 ``gt_samples`` trajectories of the nonlinear bicycle under the perturbations (gain and yaw-rate
 disturbance sampled, the planned controls applied; :meth:`reach.rover.Bicycle.rollouts`) enters ``U``
-(against the ground truth, which the tubes' frozen linearization only approximates). A **false alarm** is
+(against the ground truth: a dense sampling that a fast tube of 58-sample tests covers only with
+``p = 0.95``, and that the linearized tubes approximate). A **false alarm** is
 an unsafe verdict while the slow tube is clear (the rover would stop for nothing). The reward is Eq. 1
-with ``alpha = 0.7``, ``beta = 0.3`` (the paper's), the loss of Eq. loss_nav (0, or infinite when the set
-relied on meets ``U``) and the measured compute time as the cost.
+with ``alpha = 0.7``, ``beta = 0.3`` (the paper's), the measured compute time as the cost, and the loss of
+Eq. loss_nav measured against the slow tube's verdict (:func:`reach.policy.verdict_loss`): infinite for a
+false alarm and for a safe verdict at a step whose slow tube meets ``U``, 0 otherwise (Eq. loss_nav
+itself where the slow tube is clear; a stop at an unsafe step is the right answer, not an infinite loss).
 
 ``eps`` is calibrated first on separate calibration routes, one run per route (Property 3,
 :mod:`reach.calibration`). The **Oracle** knows both tubes and chooses, per step, the better of the paper's
-two actions (the bloated fast tube or the slow tube) under Eq. loss_nav, so it bounds every policy that
+two actions (the bloated fast tube or the slow tube) under that loss, so it bounds every policy that
 chooses between those two; "Fast, unbloated" is not such a policy (it relies on a set that Property 3 does
 not cover), so the oracle does not bound it: its row shows what the bloating buys against the truth.
 """
@@ -39,18 +45,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from reach.calibration import EpsCalibration, calibrate_epsilon
-from reach.policy import TubeCodec, nav_loss, reach_policies
-from reach.rover import MPC, Bicycle, Track, reference_path, track
+from reach.policy import TubeCodec, nav_loss, reach_policies, verdict_loss
+from reach.rover import MPC, Bicycle, PerturbedBicycle, Track, reference_path, track
 from reach.sets import BoxTube
-from reach.statistical import ReachModel
+from reach.statistical import ReachModel, SampledDynamics
 from reach.terrain import Crater, Terrain, generate_terrain
 from reach.unsafe import GridUnsafe
 from selector import Costs, RewardWeights, score_actions
 
-__all__ = ["CALIBRATION_ROUTES", "CRATERS", "ROUTES", "RoverScenario", "RouteResult", "run_scenario"]
+__all__ = ["CALIBRATION_ROUTES", "CRATERS", "DYNAMICS", "ROUTES", "RoverScenario", "RouteResult", "run_scenario"]
 
 #: The default terrain's craters (x, y, radius, depth in meters) on a 160 m x 120 m map.
 CRATERS = (Crater(45.0, 60.0, 12.0, 5.0), Crater(105.0, 35.0, 10.0, 4.5), Crater(115.0, 90.0, 14.0, 6.0))
+
+#: What the tubes sample: the nonlinear bicycle under its perturbations, or the paper's linearization of it.
+DYNAMICS = ("nonlinear", "linearized")
 
 #: Route specifications on the default terrain: fixed waypoints far from every crater; arcs that skirt a
 #: crater's unsafe rim at a clearance (``("skirt", crater, from_deg, to_deg, clearance_m)``); and approaches
@@ -65,6 +74,7 @@ ROUTES: dict[str, Any] = {
     "turn-south": ("approach", 0, 270.0, 3.5),
     "turn-middle": ("approach", 1, 200.0, 1.5),
     "skirt-east": ("skirt", 2, 190.0, 320.0, 0.5),
+    "graze-west": ("skirt", 0, 200.0, 300.0, 0.1),
 }
 
 #: Routes for calibrating eps (Property 3), disjoint from the evaluation routes.
@@ -137,9 +147,12 @@ class RoverScenario:
     max_slope: float = 20.0
     gt_samples: int = 20_000
     seed: int = 0
+    dynamics: str = "nonlinear"
     unsafe: GridUnsafe = field(init=False)
 
     def __post_init__(self) -> None:
+        if self.dynamics not in DYNAMICS:
+            raise ValueError(f"dynamics must be one of {', '.join(DYNAMICS)}, not {self.dynamics!r}")
         base = self.terrain.unsafe(self.max_slope)
         self.unsafe = GridUnsafe(_dilate(base.mask, self.body_radius / self.terrain.resolution),
                                  base.resolution, base.origin)
@@ -189,8 +202,11 @@ def route_steps(sc: RoverScenario, tr: Track, rng: np.random.Generator, *,
         plan = tr.plans[t][:H]
         if len(plan) < H:
             plan = np.vstack([plan, np.repeat(plan[-1:], H - len(plan), axis=0)])
-        u = np.column_stack([plan, np.ones(H)])  # the affine column of the linearization rides as input 1
-        sys = sc.bicycle.uncertain_system(x, tr.controls[t])
+        sys: SampledDynamics
+        if sc.dynamics == "nonlinear":
+            sys, u = PerturbedBicycle(sc.bicycle), plan
+        else:  # the affine column of the linearization rides as input 1
+            sys, u = sc.bicycle.uncertain_system(x, tr.controls[t]), np.column_stack([plan, np.ones(H)])
         f = sc.fast(sys, x, rng=rng, controls=u)
         s = sc.slow(sys, x, rng=rng, controls=u)
         gt = False
@@ -224,8 +240,8 @@ def score_route(sc: RoverScenario, res: RouteResult, eps: float, weights: Reward
     slow_meets = np.isinf(nav_loss(slow_rows, sc.unsafe, codec))
     bloated_meets = np.isinf(nav_loss(fast_rows, sc.unsafe, codec, mu=mu))
     raw_meets = np.isinf(nav_loss(fast_rows, sc.unsafe, codec))
-    loss_fast = np.where(bloated_meets, np.inf, 0.0)
-    loss_slow = np.where(slow_meets, np.inf, 0.0)
+    loss_fast = verdict_loss(bloated_meets, slow_meets)
+    loss_slow = np.zeros(len(res.steps))
     w = weights
     pols = reach_policies(eps, sc.unsafe, codec, seed=sc.seed * 1_000_003 + index)
     acts: dict[str, NDArray[np.int8]] = {}
@@ -236,7 +252,7 @@ def score_route(sc: RoverScenario, res: RouteResult, eps: float, weights: Reward
     for name, a in acts.items():
         use_slow = a == 1
         if name == "fast (unbloated)":
-            meets, lf = raw_meets, np.where(raw_meets, np.inf, 0.0)
+            meets, lf = raw_meets, verdict_loss(raw_meets, slow_meets)
         else:
             meets, lf = np.where(use_slow, slow_meets, bloated_meets), loss_fast
         run = score_actions(name, a, fast_rows, slow_rows, Costs(float(c_fast.mean()), float(c_slow.mean())), w,
@@ -250,15 +266,16 @@ def score_route(sc: RoverScenario, res: RouteResult, eps: float, weights: Reward
             "reward": float(run.reward.sum()),
         }
     res.actions = acts
+    res.summary["route"] = {"unsafe_steps_slow": int(slow_meets.sum()), "unsafe_steps_truth": int(gt.sum())}
 
 
 def run_scenario(terrain: Terrain | None = None, *, routes: dict[str, Any] | None = None,
                  calibration_routes: dict[str, Any] | None = None, seed: int = 0,
-                 gt_samples: int = 20_000, horizon: int = 15,
+                 gt_samples: int = 20_000, horizon: int = 15, dynamics: str = "nonlinear",
                  weights: RewardWeights | None = None) -> dict[str, Any]:
     """Calibrate eps, run every route, score every policy; returns the report and the per-route results."""
     terrain = terrain or generate_terrain(craters=CRATERS, seed=3, beta=4.0, relief=2.0)
-    sc = RoverScenario(terrain, gt_samples=gt_samples, horizon=horizon, seed=seed)
+    sc = RoverScenario(terrain, gt_samples=gt_samples, horizon=horizon, seed=seed, dynamics=dynamics)
     rng = np.random.default_rng(seed)
     w = weights or RewardWeights(alpha=0.7, beta=0.3)
     t0 = time.perf_counter()
@@ -271,8 +288,8 @@ def run_scenario(terrain: Terrain | None = None, *, routes: dict[str, Any] | Non
         tr = track(path, mpc, gain=float(rng.uniform(0.9, 1.1)))
         res = RouteResult(name, tr, route_steps(sc, tr, rng))
         score_route(sc, res, cal.eps, w, index=i)
-        res.summary["route"] = {"min_clearance_m": _clearance(sc, tr), "length_m": float(path.s[-1]),
-                                "max_cross_track_m": float(tr.cross_track.max())}
+        res.summary["route"].update({"min_clearance_m": _clearance(sc, tr), "length_m": float(path.s[-1]),
+                                     "max_cross_track_m": float(tr.cross_track.max())})
         results.append(res)
     totals: dict[str, dict[str, float]] = {}
     for res in results:
@@ -287,7 +304,7 @@ def run_scenario(terrain: Terrain | None = None, *, routes: dict[str, Any] | Non
         t["slow_share"] = t["slow_calls"] / t["steps"] if t["steps"] else 0.0
     return {"calibration": cal.to_dict() | {"seconds": t_cal}, "eps": cal.eps, "terrain": terrain.source,
             "models": {m.name: {"p": m.p, "delta": m.delta, "samples_per_test": m.samples} for m in (sc.fast, sc.slow)},
-            "weights": w.to_dict(), "horizon": horizon, "gt_samples": gt_samples,
+            "weights": w.to_dict(), "horizon": horizon, "gt_samples": gt_samples, "dynamics": dynamics,
             "routes": {r.name: r.summary for r in results}, "totals": totals, "_results": results, "_scenario": sc}
 
 

@@ -23,6 +23,10 @@ from typing import Any
 
 __all__ = ["main"]
 
+DYNAMICS_TEXT = {
+    "nonlinear": "the tubes sample the nonlinear bicycle under sampled perturbations",
+    "linearized": "the tubes sample the step linearized about the current state, an interval system",
+}
 POLICY_ORDER = ("fast", "slow", "random", "selector", "oracle", "fast (unbloated)")
 
 
@@ -36,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling and of the Random policy")
     p.add_argument("--gt-samples", type=int, default=20_000, help="trajectories of the dense ground truth per step")
     p.add_argument("--horizon", type=int, default=15, help="steps of 0.2 s certified before each maneuver")
+    p.add_argument("--dynamics", choices=("nonlinear", "linearized"), default="nonlinear",
+                   help="what the tubes sample: the nonlinear bicycle under its perturbations, or the paper's "
+                        "uncertain linear system (the step linearized about the current state, held over the horizon)")
     p.add_argument("--out", type=Path, default=Path("runs/rover"), help="folder for the JSON and the figures")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     return p
@@ -168,13 +175,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                   "themselves (in-sample)", file=sys.stderr)
         t0 = time.perf_counter()
         rep = run_scenario(terrain, routes=routes, calibration_routes=cal_routes or (routes and routes),
-                           seed=args.seed, gt_samples=args.gt_samples, horizon=args.horizon)
+                           seed=args.seed, gt_samples=args.gt_samples, horizon=args.horizon,
+                           dynamics=args.dynamics)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"edgecloud-rover: error: {exc}", file=sys.stderr)
         return 2
     results, sc = rep.pop("_results"), rep.pop("_scenario")
     cal = rep["calibration"]
     print(f"terrain: {rep['terrain']}; unsafe cells {100 * float(sc.unsafe.mask.mean()):.1f}%")
+    print(f"dynamics: {rep['dynamics']} ({DYNAMICS_TEXT[rep['dynamics']]})")
     print(f"models: fast p = {rep['models']['fast']['p']}, delta = {rep['models']['fast']['delta']} "
           f"({rep['models']['fast']['samples_per_test']} samples per test); slow p = {rep['models']['slow']['p']}, "
           f"delta = {rep['models']['slow']['delta']} ({rep['models']['slow']['samples_per_test']} samples per test)")
@@ -186,7 +195,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         r = rows["route"]
         title = (f"\n== {name}: {r['length_m']:.0f} m, closest approach to an unsafe cell "
                  f"{r['min_clearance_m']:.1f} m, "
-                 f"max cross-track error {r['max_cross_track_m']:.3f} m ==")
+                 f"max cross-track error {r['max_cross_track_m']:.3f} m; unsafe steps: {r['unsafe_steps_slow']} "
+                 f"by the slow tube, {r['unsafe_steps_truth']} by the truth ==")
         print(format_table(rows, title))
     print(format_table(rep["totals"], f"\n== all routes ({time.perf_counter() - t0:.0f} s) =="))
     print("Oracle: per step, the better of the two actions (bloated fast tube, slow tube) knowing both; it bounds "

@@ -225,13 +225,15 @@ def test_offpolrs_calls_the_slow_model_only_when_the_bloated_fast_set_meets_the_
 
     pols = reach_policies(eps, unsafe, codec)
     w = RewardWeights(alpha=0.7, beta=0.3)
-    rows_fast = codec.rows([far, near, near, hit])
-    rows_slow = codec.rows([far, tube(8.0), tube(10.2), hit])  # the slow sets of the same four steps
-    assert pols["selector"].actions(rows_fast, 0.05, w).tolist() == [0, 1, 1, 1]
-    # the oracle calls only where the call changes the verdict: the bloated fast set meets U, the slow not
-    assert pols["oracle"].actions(rows_fast, 0.05, w, y_slow=rows_slow).tolist() == [0, 1, 0, 0]
-    assert pols["fast"].actions(rows_fast, 0.05, w).tolist() == [0, 0, 0, 0]
-    assert pols["slow"].actions(rows_fast, 0.05, w).tolist() == [1, 1, 1, 1]
+    rows_fast = codec.rows([far, near, near, hit, far])
+    rows_slow = codec.rows([far, tube(8.0), tube(10.2), hit, hit])  # the slow sets of the same five steps
+    assert pols["selector"].actions(rows_fast, 0.05, w).tolist() == [0, 1, 1, 1, 0]
+    # the oracle calls only where the call changes the verdict: a false alarm of the bloated fast set (step
+    # 2), or an unsafe step that it would certify (step 5: Property 3 failed there; Eq. loss_nav alone would
+    # price the certification 0 and the slow set's stop inf)
+    assert pols["oracle"].actions(rows_fast, 0.05, w, y_slow=rows_slow).tolist() == [0, 1, 0, 0, 1]
+    assert pols["fast"].actions(rows_fast, 0.05, w).tolist() == [0, 0, 0, 0, 0]
+    assert pols["slow"].actions(rows_fast, 0.05, w).tolist() == [1, 1, 1, 1, 1]
     d = pols["selector"].decide(near.to_vector(), 0.05, w)
     assert d.model == "slow" and d.estimator == "rs_bloat"
     assert (d.score, d.score_value) == ("bloated_set_meets_unsafe", 1.0)

@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from reach.rover import MPC, Bicycle, reference_path, track
+from reach.rover import MPC, Bicycle, PerturbedBicycle, reference_path, track
+from reach.statistical import ReachModel
 from reach.terrain import Crater, Terrain, generate_terrain, load_dem
 
 
@@ -41,7 +42,7 @@ def test_the_ground_truth_rollouts_are_the_nonlinear_bicycle_under_the_perturbat
         x = exact.step(x, u)
     m = Bicycle()
     many = m.rollouts(x0, plan, np.random.default_rng(1), 20_000)
-    # the heading after 3 s spans the gain range [1 - w, 1 + w] plus the accumulated drift
+    # the heading after 3 s spans the gain range [1 - w, 1 + w] plus the drift held over the 15 steps
     yaw_end = many[:, -1, 2] - x0[2]
     nominal = exact.rollouts(x0, plan, np.random.default_rng(0), 1)[0, -1, 2] - x0[2]
     assert yaw_end.min() < nominal * (1 - 0.15) and yaw_end.max() > nominal * (1 + 0.15)
@@ -52,6 +53,48 @@ def test_the_ground_truth_rollouts_are_the_nonlinear_bicycle_under_the_perturbat
     for u in plan:
         xl = A @ xl + B @ u + c
     assert np.hypot(*(xl[:2] - many[:, -1, :2].mean(axis=0))) > 0.5
+
+
+def test_a_perturbation_is_the_nonlinear_step_with_that_gain_and_that_disturbance_held_over_the_horizon():
+    m = Bicycle()
+    model = PerturbedBicycle(m)
+    x0, plan = np.array([2.0, -1.0, 0.3, 1.2]), np.tile([0.2, -0.3], (6, 1))
+    runs = model.propagate(np.array([[1.0, 0.0], [1.15, 0.0], [1.15, 0.04]]), x0, plan)
+    for row, gain in ((0, 1.0), (1, 1.15)):
+        x = x0
+        for t, u in enumerate(plan):
+            np.testing.assert_allclose(runs[row, t], x, atol=1e-12)
+            x = m.step(x, u, gain=gain)
+    # the disturbance adds dt * b to the heading at every step, the same b each time
+    yaw_gap = runs[2, 1:, 2] - runs[1, 1:, 2]
+    np.testing.assert_allclose(yaw_gap[0], m.dt * 0.04, atol=1e-12)
+    assert np.all(np.diff(yaw_gap) > 0)
+    p = model.sample(np.random.default_rng(0), 50_000)
+    assert p[:, 0].min() >= 1 - m.yaw_uncertainty and p[:, 0].max() <= 1 + m.yaw_uncertainty
+    assert abs(p[:, 1]).max() <= m.yaw_drift and abs(p[:, 1]).max() > 0.99 * m.yaw_drift
+    with pytest.raises(ValueError, match="control"):
+        model.propagate(p[:2], x0)
+
+
+def test_tubes_of_the_nonlinear_bicycle_cover_the_truth_as_their_confidence_says_and_no_more():
+    """The fast tube (p = 0.95) leaves some of the true spread outside, the slow one (p = 0.999) almost
+    none; the tube of the paper's linearized interval system, frozen over a 3 s turn, misses most of it."""
+    m, rng = Bicycle(), np.random.default_rng(4)
+    x0, plan = np.array([0.0, 0.0, 0.3, 1.5]), np.tile([0.0, 0.35], (15, 1))  # a 3 s left turn
+    model = PerturbedBicycle(m)
+    truth = m.rollouts(x0, plan, rng, 4000)
+
+    def outside(tube):  # the share of true trajectories that leave the tube's position boxes somewhere
+        t, p = tube.project([0, 1]), truth[:, :, :2]
+        return float(1 - ((p >= t.lo) & (p <= t.hi)).all(axis=(1, 2)).mean())
+
+    fast = [outside(ReachModel("fast", 0.95, 0.05)(model, x0, rng=rng, controls=plan).tube) for _ in range(20)]
+    slow = outside(ReachModel("slow", 0.999, 0.001)(model, x0, rng=rng, controls=plan).tube)
+    assert 0 < np.mean(fast) <= 0.05 and max(fast) > 0.005
+    assert slow <= 0.002
+    lin = m.uncertain_system(x0, plan[0])
+    wide = ReachModel("fast", 0.95, 0.05)(lin, x0, rng=rng, controls=np.column_stack([plan, np.ones(15)])).tube
+    assert outside(wide) > 0.5  # the frozen linearization turns less than the bicycle does
 
 
 @pytest.mark.parametrize("waypoints, max_cte", [
@@ -144,9 +187,14 @@ def test_a_short_scenario_run_the_selector_is_safe_and_cheaper(tmp_path, capsys)
     (["--routes", "/nonexistent.json"], "No such file"),
     (["--dem", "/nonexistent.tif"], "no such DEM file"),
     (["--gt-samples", "0"], "must be >= 1"),
+    (["--dynamics", "exact"], "invalid choice"),
 ])
 def test_bad_arguments_exit_2(argv, message, capsys):
     from scenarios.rover_cli import main
 
-    assert main(argv) == 2
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse's own errors
+        rc = exc.code
+    assert rc == 2
     assert message in capsys.readouterr().err
