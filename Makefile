@@ -5,11 +5,13 @@ BIN := $(VENV)/bin
 # Extras installed by `make install`: everything (the edge extra includes the cloud and the models).
 EXTRAS ?= loadtest,rover,test
 PYTEST_ARGS ?=
+# podman's settings for a host without systemd (see deploy/containers.conf)
+export CONTAINERS_CONF ?= $(CURDIR)/deploy/containers.conf
 
 # Extra arguments of edgecloud-train for `make models` (for example --slow-from perception/assets).
 TRAIN_ARGS ?=
 
-.PHONY: install demo models linreg taxinet rover test lint clean
+.PHONY: install demo models linreg taxinet rover test compose-test images lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -43,9 +45,17 @@ taxinet: install
 rover: install
 	$(BIN)/edgecloud-rover --out runs/rover
 
-## test: lint and type-check, then the default test suite
+## test: lint and type-check, then the default test suite (everything but the container stack)
 test: lint
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m 'not compose' $(PYTEST_ARGS)
+
+## images: the base image (debootstrap) and the four images, built with podman and this host's pip config
+images: install
+	$(BIN)/python -m loadtest.containers build
+
+## compose-test: build the images, run docker-compose.yml on podman end to end, tear it down (as root)
+compose-test: install
+	$(BIN)/python -m pytest -m compose -s -p no:cacheprovider tests/compose $(PYTEST_ARGS)
 
 lint: install
 	$(BIN)/ruff check .

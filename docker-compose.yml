@@ -1,22 +1,30 @@
 # edgecloud on Docker: a Zenoh router, the cloud tier and the edge tier; the robot stream is a profile.
-#   EDGECLOUD_CLOUD_TOKEN=$(openssl rand -hex 24) docker compose up --build
+#   export EDGECLOUD_CLOUD_TOKEN=$(openssl rand -hex 24)
+#   docker compose up --build -d
 #   docker compose --profile robot run --rm robot          # stream a generated taxiing run over Zenoh
-#   docker compose --profile loadtest run --rm loadtest    # cost vs loss per policy; report in ./runs/loadtest
-# Every setting is an environment variable (EDGECLOUD_CLOUD_*, EDGECLOUD_EDGE_*); see README.md.
-name: edgecloud
+#   mkdir -p runs && EDGECLOUD_UID=$(id -u) docker compose --profile loadtest run --rm loadtest
+#                                                          # cost vs loss per policy; report in ./runs/loadtest
+# Every setting is an environment variable (EDGECLOUD_CLOUD_*, EDGECLOUD_EDGE_*); see README.md. The build
+# and the images are too: EDGECLOUD_BASE_IMAGE (an image with Python 3.11), EDGECLOUD_TORCH_INDEX_URL,
+# EDGECLOUD_IMAGE_PREFIX and EDGECLOUD_IMAGE_TAG (the images' names), EDGECLOUD_ZENOH_IMAGE (the official
+# router by default; edgecloud-zenoh:latest is the zenoh library's router, built with --target zenoh).
 
 x-build: &build
   context: .
   dockerfile: deploy/Dockerfile
+  args:
+    BASE_IMAGE: ${EDGECLOUD_BASE_IMAGE:-python:3.11-slim}
+    TORCH_INDEX_URL: ${EDGECLOUD_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
 
 services:
   zenoh:
-    image: eclipse/zenoh:1.10.2
+    image: ${EDGECLOUD_ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
     command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
     ports: ["7447:7447"]
     restart: unless-stopped
 
   cloud:
+    image: ${EDGECLOUD_IMAGE_PREFIX:-edgecloud}-cloud:${EDGECLOUD_IMAGE_TAG:-latest}
     build: {<<: *build, target: cloud}
     environment:
       EDGECLOUD_CLOUD_TOKEN: ${EDGECLOUD_CLOUD_TOKEN:?set EDGECLOUD_CLOUD_TOKEN to a secret}
@@ -32,7 +40,7 @@ services:
     depends_on:
       zenoh: {condition: service_started}
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8001/readyz', timeout=2)"]
+      test: ["CMD", "python", "-m", "serving.healthcheck", "http://127.0.0.1:8001/readyz"]
       interval: 5s
       timeout: 3s
       start_period: 60s
@@ -40,6 +48,7 @@ services:
     restart: unless-stopped
 
   edge:
+    image: ${EDGECLOUD_IMAGE_PREFIX:-edgecloud}-edge:${EDGECLOUD_IMAGE_TAG:-latest}
     build: {<<: *build, target: edge}
     environment:
       EDGECLOUD_EDGE_HOST: 0.0.0.0
@@ -57,7 +66,7 @@ services:
       cloud: {condition: service_healthy}
       zenoh: {condition: service_started}
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2)"]
+      test: ["CMD", "python", "-m", "serving.healthcheck", "http://127.0.0.1:8000/readyz"]
       interval: 5s
       timeout: 3s
       start_period: 60s
@@ -66,6 +75,7 @@ services:
 
   robot:
     profiles: ["robot"]
+    image: ${EDGECLOUD_IMAGE_PREFIX:-edgecloud}-edge:${EDGECLOUD_IMAGE_TAG:-latest}
     build: {<<: *build, target: edge}
     command: ["edgecloud-robot", "--mode", "client", "--connect", "tcp/zenoh:7447", "--frames", "300", "--fps", "10"]
     depends_on:
@@ -73,11 +83,15 @@ services:
 
   loadtest:
     profiles: ["loadtest"]
+    image: ${EDGECLOUD_IMAGE_PREFIX:-edgecloud}-loadtest:${EDGECLOUD_IMAGE_TAG:-latest}
     build: {<<: *build, target: loadtest}
+    user: ${EDGECLOUD_UID:-10001}
     command: ["edgecloud-loadtest", "run", "--edge", "http://edge:8000", "--cloud", "http://cloud:8001",
               "--frames", "200", "--out", "/runs/loadtest", "--quiet"]
     environment:
       EDGECLOUD_CLOUD_TOKEN: ${EDGECLOUD_CLOUD_TOKEN:?set EDGECLOUD_CLOUD_TOKEN to a secret}
-    volumes: ["./runs:/runs"]
+      HOME: /tmp
+      MPLCONFIGDIR: /tmp/matplotlib
+    volumes: ["${EDGECLOUD_RUNS:-./runs}:/runs"]
     depends_on:
       edge: {condition: service_healthy}

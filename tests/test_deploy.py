@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import json
 import re
 import tomllib
 from pathlib import Path
@@ -74,7 +75,7 @@ def test_dockerfile_targets_and_commands_exist():
     assert {"base", "cloud", "edge"} <= set(targets)
     for svc in ("cloud", "edge", "robot", "loadtest"):
         assert COMPOSE["services"][svc]["build"]["target"] in targets
-    commands = re.findall(r'^CMD \["([\w-]+)"', DOCKERFILE, flags=re.M)
+    commands = re.findall(r'^CMD \["(edgecloud-[\w-]+)"', DOCKERFILE, flags=re.M)
     commands += [COMPOSE["services"][s]["command"][0] for s in ("robot", "loadtest")]
     assert commands == ["edgecloud-cloud", "edgecloud-edge", "edgecloud-loadtest", "edgecloud-robot",
                         "edgecloud-loadtest"]
@@ -84,6 +85,25 @@ def test_dockerfile_targets_and_commands_exist():
     assert "download.pytorch.org/whl/cpu" in DOCKERFILE  # the CPU build of torch
     for folder in ("selector", "perception", "serving", "cloud_server", "edge_client"):
         assert f"COPY {folder} {folder}" in DOCKERFILE
+
+
+def test_the_router_image_takes_the_compose_command_of_the_official_one():
+    from serving.router import build_parser
+
+    assert re.search(r'^ENTRYPOINT \["python", "-m", "serving.router"\]', DOCKERFILE, flags=re.M)
+    cmd = json.loads(re.search(r"^FROM python AS zenoh$.*?^CMD (\[.*?\])$", DOCKERFILE, flags=re.M | re.S)[1])
+    for argv in (cmd, COMPOSE["services"]["zenoh"]["command"]):  # zenohd's flags, which our router takes too
+        args = build_parser().parse_args(argv)
+        assert args.listen == ["tcp/0.0.0.0:7447"] and args.multicast is False
+    assert COMPOSE["services"]["zenoh"]["image"].startswith("${EDGECLOUD_ZENOH_IMAGE:-eclipse/zenoh:")
+
+
+def test_healthchecks_have_no_spaces_in_their_words():
+    """podman's Docker API splits exec-form healthcheck words at spaces (python -c "..." breaks)."""
+    for name in ("cloud", "edge"):
+        assert not any(" " in word for word in COMPOSE["services"][name]["healthcheck"]["test"])
+    for line in re.findall(r"^\s*CMD (\[.*\])$", DOCKERFILE, flags=re.M):
+        assert not any(" " in word for word in json.loads(line))
 
 
 def test_loadtest_command_parses_and_shares_the_token():
