@@ -120,9 +120,9 @@ def _sample_frame() -> tuple[bytes, str]:
     import numpy as np
     from PIL import Image
 
-    from perception.runway import RunwayRenderer
+    from perception.scenes import make_renderer
 
-    r = RunwayRenderer()
+    r = make_renderer()
     img = r.render(r.sample_poses(np.random.default_rng(0), 1), np.random.default_rng(0))[0]
     buf = io.BytesIO()
     Image.fromarray(img).save(buf, "PNG")

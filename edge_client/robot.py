@@ -33,9 +33,10 @@ def generated_frames(n: int, *, seed: int = 0, fps: float = 10.0, condition: str
     """Encoded frames of a taxiing run, rendered one by one, with their ground truth."""
     from PIL import Image
 
-    from perception.runway import D_NORM, THETA_NORM, RunwayRenderer
+    from perception.runway import D_NORM, THETA_NORM
+    from perception.scenes import make_renderer
 
-    r = RunwayRenderer()
+    r = make_renderer()
     poses, _ = r.trajectory(np.random.default_rng(seed), n, fps=fps, condition=condition)  # type: ignore[arg-type]
     rng = np.random.default_rng([seed, 1])
     for k in range(n):

@@ -69,7 +69,8 @@ def encode(image: NDArray[np.uint8], fmt: str = "PNG") -> tuple[bytes, str]:
 def generated_stream(n: int, *, source: str = "test", seed: int = 0, fmt: str = "PNG",
                      fps: float = 10.0) -> FrameSet:
     """``n`` frames of the test split or of a taxiing trajectory, rendered and encoded."""
-    from perception.runway import D_NORM, THETA_NORM, RunwayRenderer
+    from perception.runway import D_NORM, THETA_NORM
+    from perception.scenes import make_renderer
 
     if n < 1:
         raise ValueError("a stream needs at least one frame")
@@ -82,7 +83,7 @@ def generated_stream(n: int, *, source: str = "test", seed: int = 0, fmt: str = 
 
         lo, hi = SPLITS["test"].s_range  # roll inside the test split's stretch of runway: held out
         speed = min(5.0, 0.95 * (hi - lo) * fps / n)
-        r = RunwayRenderer()
+        r = make_renderer()
         poses, _ = r.trajectory(np.random.default_rng(seed), n, fps=fps, speed=speed, s0=lo)
         images = r.render(poses, np.random.default_rng([seed, 1]))
     else:
@@ -96,11 +97,14 @@ def generated_stream(n: int, *, source: str = "test", seed: int = 0, fmt: str = 
 
 
 def folder_stream(folder: str | Path, n: int | None = None) -> FrameSet:
-    """The frames of a TaxiNet-format folder, in the order of its ``labels.csv`` (the first ``n``)."""
+    """The frames of a TaxiNet-format folder, in the order of its ``labels.csv`` (the first ``n``), with
+    their labels in the sign of ``d`` the shipped models answer in (their scene's; labels.csv has TaxiNet's)."""
     from perception.dataset import read_folder
+    from perception.scenes import TAXINET_D_SIGN, default_scene
 
     tf = read_folder(folder)
-    targets, conditions = tf.targets, tf.conditions
+    targets, conditions = tf.targets.copy(), tf.conditions
+    targets[:, 0] *= TAXINET_D_SIGN[default_scene()]
     count = len(tf) if n is None else min(n, len(tf))
     frames = []
     for k in range(count):

@@ -4,9 +4,11 @@
     edgecloud-perception generate --sequence --frames 300 --out data/run      # a taxiing run, frame by frame
     edgecloud-perception install --from runs/models/assets                    # a training run -> shipped
     edgecloud-perception evaluate --n 2000                                    # MSE / RMSE, per condition
+    edgecloud-perception evaluate --folder ../xplane_taxinet_val              # any TaxiNet-format folder
     edgecloud-perception bench                                                # fast vs slow latency
     edgecloud-perception calibrate                                            # the selector's calibration
     edgecloud-perception gap-analysis --n 4000                                # can a score rank the gap?
+    edgecloud-perception side-by-side --folder DIR --scene xplane             # real frames beside renders
 
 Every command prints a table and, with ``--json FILE``, writes its figures as JSON.
 """
@@ -20,12 +22,13 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from perception.errors import PerceptionError
 
+SCENE_CHOICES = ("taxinet-v1", "xplane")
 ASSETS_HELP = "folder of the shipped models (default: the package's assets)"
 
 
@@ -53,18 +56,18 @@ def _update_card(assets: Path, key: str, value: Any) -> None:
 
 def cmd_generate(args: argparse.Namespace) -> int:
     from perception.dataset import generate, write_folder
-    from perception.runway import RunwayRenderer
+    from perception.scenes import make_renderer
 
-    r = RunwayRenderer()
+    r = make_renderer(args.scene)
     t0 = time.perf_counter()
     if args.sequence:
         poses, times = r.trajectory(np.random.default_rng(args.seed), args.frames, fps=args.fps, speed=args.speed,
                                     s0=args.s0, condition=args.condition, occluder=not args.no_occluder)
         images = r.render(poses, np.random.default_rng([args.seed, 1]))
-        path = write_folder(args.out, images, poses, times=times, prefix="run")
+        path = write_folder(args.out, images, poses, d_sign=r.D_SIGN, times=times, prefix="run")
     else:
         images, poses = generate(args.split, args.n, seed=args.seed, renderer=r)
-        path = write_folder(args.out, images, poses, prefix=args.split)
+        path = write_folder(args.out, images, poses, d_sign=r.D_SIGN, prefix=args.split)
     dt = time.perf_counter() - t0
     print(f"wrote {len(poses)} images and {path} in {dt:.1f} s")
     return 0
@@ -135,7 +138,75 @@ def evaluate_models(assets: Path, n: int, seed: int, threads: int) -> dict[str, 
     return out
 
 
+#: Cross-track errors smaller than this are too close to the line for their sign to count.
+SIGN_MIN_D_M = 0.5
+
+
+def _folder_errors(d: np.ndarray, th: np.ndarray, d_true: np.ndarray, th_true: np.ndarray) -> dict[str, float]:
+    from perception.runway import D_NORM, THETA_NORM
+
+    big = np.abs(d_true) > SIGN_MIN_D_M
+    return {"n": int(len(d)), "rmse_d_m": float(np.sqrt(np.mean(np.square(d - d_true)))),
+            "rmse_theta_deg": float(np.sqrt(np.mean(np.square(th - th_true)))),
+            "mse_normalized": float(np.mean(np.square((d - d_true) / D_NORM) + np.square((th - th_true) / THETA_NORM))),
+            "sign_right": int((np.sign(d[big]) == np.sign(d_true[big])).sum()), "sign_frames": int(big.sum())}
+
+
+def evaluate_folder(folder: Path, assets: Path, threads: int, batch: int = 16) -> dict[str, Any]:
+    """Both tiers on every frame of a TaxiNet-format folder (ours or the NASA ULI dataset's), against a
+    constant-zero prediction, overall and per condition (from the folder's period_of_day and cloud_type)."""
+    from perception.dataset import read_folder
+    from perception.predictor import Predictor
+    from perception.scenes import TAXINET_D_SIGN, scene_of_card
+
+    tf = read_folder(folder)
+    scene = scene_of_card(assets / "model_card.json")
+    sign = TAXINET_D_SIGN.get(scene, 1.0)  # the models answer in their scene's sign of d; TaxiNet's is left
+    if len(tf) == 0:
+        raise PerceptionError(f"{folder}/labels.csv lists no frames")
+    preds: dict[str, list[tuple[float, float]]] = {"slow": [], "fast": []}
+    kinds: tuple[Literal["slow", "fast"], ...] = ("slow", "fast")
+    for kind in kinds:
+        model = Predictor.load(kind, assets=assets, threads=threads)
+        for k0 in range(0, len(tf), batch):
+            images = [tf.read_image(k) for k in range(k0, min(k0 + batch, len(tf)))]
+            preds[kind] += [(sign * p.d_m, p.theta_deg) for p in model.predict(images)]
+    cond = np.asarray(tf.conditions)
+    groups = {"all": np.ones(len(tf), dtype=bool)} | {c: cond == c for c in sorted(set(cond.tolist()))}
+    out: dict[str, Any] = {"folder": str(folder), "n": len(tf), "sign_min_d_m": SIGN_MIN_D_M, "models": {}}
+    out["scene"], out["d_sign_to_taxinet"] = scene, sign
+    for name, rows in [*preds.items(), ("zero", [(0.0, 0.0)] * len(tf))]:
+        y = np.asarray(rows, dtype=float)
+        out["models"][name] = {g: _folder_errors(y[m, 0], y[m, 1], tf.d[m], tf.theta[m]) for g, m in groups.items()}
+    s, f = out["models"]["slow"]["all"], out["models"]["fast"]["all"]
+    out["fast_vs_slow_rmse"] = {"d": f["rmse_d_m"] / s["rmse_d_m"] - 1,
+                                "theta": f["rmse_theta_deg"] / s["rmse_theta_deg"] - 1}
+    return out
+
+
+def _print_folder(res: dict[str, Any]) -> None:
+    print(f"{res['folder']}: {res['n']} labelled frames; sign of d counted where |d| > {res['sign_min_d_m']} m")
+    if res["d_sign_to_taxinet"] != 1.0:
+        print(f"the models were trained on scene {res['scene']}, whose d is positive right of the centerline: "
+              "their d is read with the opposite sign, TaxiNet's (positive left)")
+    print(f"{'model':<6} {'condition':<10} {'n':>4} {'RMSE d (m)':>11} {'RMSE theta (deg)':>17} {'MSE (norm.)':>12} "
+          f"{'sign of d right':>16}")
+    for kind, per in res["models"].items():
+        for cond, r in per.items():
+            sign = f"{r['sign_right']}/{r['sign_frames']}" if r["sign_frames"] else "-"
+            print(f"{kind:<6} {cond:<10} {r['n']:>4} {r['rmse_d_m']:>11.3f} {r['rmse_theta_deg']:>17.3f} "
+                  f"{r['mse_normalized']:>12.5f} {sign:>16}")
+    v = res["fast_vs_slow_rmse"]
+    print(f"fast tier's RMSE vs the slow model's: d {100 * v['d']:+.1f}%, theta {100 * v['theta']:+.1f}% "
+          "('zero' predicts d = 0, theta = 0 on every frame)")
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.folder:
+        res = evaluate_folder(Path(args.folder), _assets(args.assets), args.threads)
+        _print_folder(res)
+        _write_json(res, args.json)
+        return 0
     res = evaluate_models(_assets(args.assets), args.n, args.seed, args.threads)
     print(f"test split, first {res['n']} images (predicting the mean: MSE {res['trivial_mse_normalized']:.4f})")
     print(f"{'model':<6} {'condition':<10} {'n':>6} {'MSE (norm.)':>12} {'RMSE d (m)':>11} {'RMSE theta (deg)':>17}")
@@ -216,9 +287,9 @@ def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0) -> dic
 
 
 def bench_renderer(n: int) -> dict[str, Any]:
-    from perception.runway import RunwayRenderer
+    from perception.scenes import make_renderer
 
-    r = RunwayRenderer()
+    r = make_renderer()
     poses = r.sample_poses(np.random.default_rng(0), n)
     r.render(poses[:8], np.random.default_rng(1))
     t = time.perf_counter()
@@ -310,6 +381,38 @@ def cmd_gap_analysis(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- side-by-side ------------------------------------------------------------------------------------------
+
+def cmd_side_by_side(args: argparse.Namespace) -> int:
+    """Real frames beside renders of their labelled poses (each frame's d, theta, s and condition)."""
+    from PIL import Image
+
+    from perception.dataset import read_folder
+    from perception.runway import Poses
+    from perception.scenes import make_renderer
+
+    tf = read_folder(args.folder)
+    r = make_renderer(args.scene)
+    idx = [int(k) for k in args.frames.split(",")] if args.frames else list(range(0, len(tf), max(1, len(tf) // 4)))[:4]
+    if not idx or max(idx) >= len(tf) or min(idx) < 0:
+        raise PerceptionError(f"frames must lie in 0..{len(tf) - 1}")
+    W, H = r.camera.width, r.camera.height_px
+    sign = r.D_SIGN  # labels.csv has TaxiNet's d; the renderer takes its own
+    poses = Poses(sign * tf.d[idx], tf.theta[idx], np.nan_to_num(tf.s[idx], nan=500.0),
+                  np.asarray([tf.conditions[k] for k in idx]), np.ones(len(idx), dtype=bool),
+                  np.clip(tf.cloud_type[idx], 0, 4))
+    rendered = r.render(poses, np.random.default_rng(args.seed), noise=False)
+    sheet = Image.new("RGB", (2 * W, H * len(idx)), "white")
+    for row, k in enumerate(idx):
+        sheet.paste(tf.read_image(k).convert("RGB").resize((W, H), Image.Resampling.LANCZOS), (0, row * H))
+        sheet.paste(Image.fromarray(rendered[row]), (W, row * H))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(args.out)
+    print(f"wrote {args.out}: {len(idx)} real frames of {args.folder} (left) and scene {r.scene} at their poses "
+          "(right)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-perception", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -329,6 +432,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--condition", choices=["morning", "afternoon", "overcast", "night"], default="afternoon",
                    help="sequence: lighting condition")
     g.add_argument("--no-occluder", action="store_true", help="sequence: no aircraft part in view")
+    g.add_argument("--scene", choices=SCENE_CHOICES, default=None,
+                   help="the renderer (default: the scene the shipped models were trained on)")
     g.set_defaults(func=cmd_generate)
 
     i = sub.add_parser("install", help="make a training run's assets the shipped models", formatter_class=fmt)
@@ -336,8 +441,11 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--assets", help=ASSETS_HELP)
     i.set_defaults(func=cmd_install)
 
-    e = sub.add_parser("evaluate", help="both tiers on the test split", formatter_class=fmt)
+    e = sub.add_parser("evaluate", help="both tiers on the test split, or on a TaxiNet-format folder",
+                       formatter_class=fmt)
     e.add_argument("--assets", help=ASSETS_HELP)
+    e.add_argument("--folder", help="a TaxiNet-format folder (labels.csv and its PNGs, such as the NASA ULI "
+                                    "X-Plane frames) instead of the generated test split")
     e.add_argument("--n", type=int, default=2000, help="test images")
     e.add_argument("--seed", type=int, default=0, help="dataset seed")
     e.add_argument("--threads", type=int, default=2, help="torch threads")
@@ -364,6 +472,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", help="calibration JSON (default: ASSETS/selector_calibration.json)")
     c.add_argument("--pairs", help="also save the pairs (y_fast, y_slow, y_true, scores) as .npz")
     c.set_defaults(func=cmd_calibrate)
+
+    v = sub.add_parser("side-by-side", help="real frames beside renders of their labelled poses", formatter_class=fmt)
+    v.add_argument("--folder", required=True, help="a TaxiNet-format folder")
+    v.add_argument("--frames", help="comma-separated frame indices (default: four spread over the folder)")
+    v.add_argument("--scene", choices=SCENE_CHOICES, default=None, help="the renderer (default: the shipped scene)")
+    v.add_argument("--seed", type=int, default=0, help="appearance seed of the renders")
+    v.add_argument("--out", default="runs/side_by_side.png", help="the picture")
+    v.set_defaults(func=cmd_side_by_side)
 
     a = sub.add_parser("gap-analysis", help="how well each score the edge has ranks frames by the loss gap",
                        formatter_class=fmt)

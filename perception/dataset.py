@@ -24,7 +24,6 @@ from PIL import Image
 
 from perception.errors import DatasetError
 from perception.runway import (
-    CLOUD_TYPE,
     D_NORM,
     PERIOD_OF_DAY,
     RUNWAY_LENGTH,
@@ -32,6 +31,7 @@ from perception.runway import (
     Poses,
     RunwayRenderer,
 )
+from perception.scenes import make_renderer
 
 __all__ = [
     "LABEL_COLUMNS",
@@ -90,7 +90,7 @@ def iter_generate(
     sp = _split(split)
     if n < 0 or start < 0:
         raise DatasetError("n and start must be >= 0")
-    r = renderer or RunwayRenderer()
+    r = renderer or make_renderer()
     end = start + n
     for chunk in range(start // _CHUNK, math.ceil(end / _CHUNK) if end else 0):
         rng = np.random.default_rng([seed, sp.index, chunk])
@@ -127,20 +127,25 @@ def generate(
     """``n`` images of a split (``uint8``, ``(n, H, W, 3)``) and their poses."""
     parts = list(iter_generate(split, n, seed=seed, renderer=renderer))
     if not parts:
-        r = renderer or RunwayRenderer()
+        r = renderer or make_renderer()
         c = r.camera
         return np.zeros((0, c.height_px, c.width, 3), np.uint8), r.sample_poses(np.random.default_rng(0), 0)
     images = np.concatenate([p[0] for p in parts])
     poses = Poses(*(np.concatenate([getattr(p[1], f) for p in parts])
-                    for f in ("d", "theta", "s", "condition", "occluder")))
+                    for f in ("d", "theta", "s", "condition", "occluder", "cloud")))
     return images, poses
 
 
 def write_folder(
-    folder: str | Path, images: NDArray[np.uint8], poses: Poses, *, times: NDArray[np.float64] | None = None,
-    prefix: str = "runway",
+    folder: str | Path, images: NDArray[np.uint8], poses: Poses, *, d_sign: float,
+    times: NDArray[np.float64] | None = None, prefix: str = "runway",
 ) -> Path:
-    """Write PNGs and a TaxiNet ``labels.csv``; returns the CSV's path."""
+    """Write PNGs and a TaxiNet ``labels.csv``; returns the CSV's path.
+
+    ``d_sign`` turns the poses' ``d`` into TaxiNet's (positive left of the centerline): the renderer's
+    ``D_SIGN`` (-1 for ``taxinet-v1``, whose ``d`` is positive right; 1 for ``xplane``)."""
+    if d_sign not in (-1.0, 1.0):
+        raise DatasetError(f"d_sign must be 1 or -1, not {d_sign}")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     if len(images) != len(poses):
@@ -154,10 +159,10 @@ def write_folder(
             cond = str(poses.condition[k])
             name = f"{prefix}_{cond}_{k:06d}.png"
             Image.fromarray(images[k]).save(folder / name, optimize=False, compress_level=1)
-            d, th, s = float(poses.d[k]), float(poses.theta[k]), float(poses.s[k])
+            d, th, s = d_sign * float(poses.d[k]), float(poses.theta[k]), float(poses.s[k])
             w.writerow([name, f"{t[k]:.3f}", f"{t[k] - t[0]:.3f}", f"{d:.6f}", f"{d / D_NORM:.6f}", f"{s:.6f}",
                         f"{s / RUNWAY_LENGTH:.6f}", f"{th:.6f}", f"{th / THETA_NORM:.6f}",
-                        PERIOD_OF_DAY[cond], CLOUD_TYPE[cond]])
+                        PERIOD_OF_DAY[cond], int(poses.cloud[k])])
     return path
 
 

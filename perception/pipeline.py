@@ -12,6 +12,10 @@ interrupted stage resumes from its checkpoint; run the same command again):
    (:mod:`perception.selector_calibration`);
 5. ``evaluate``: both tiers on the test split, per condition, and their latencies side by side.
 
+``--scene`` names the renderer of every image the stages use (:mod:`perception.scenes`; ``xplane`` by
+default), recorded in the run folder and the model card: a run resumes only with its own scene, and once
+installed, the card's scene is what every synthetic frame is drawn with.
+
 The model card records, for every stage, its configuration and measurements, and in ``data`` which images
 each stage used (a test checks that the selector's calibration images touch no other stage's).
 ``edgecloud-perception install --from OUT/assets`` makes the result the shipped models.
@@ -24,7 +28,8 @@ import json
 import shutil
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -84,10 +89,52 @@ def _slow_from(assets: Path, dest: Path) -> dict[str, Any]:
     return record
 
 
+@contextmanager
+def use_scene(out: Path, scene: str) -> Iterator[None]:
+    """Draw every image of this process and its workers with ``scene`` while the block runs; refuse a run
+    folder started with another."""
+    import os
+
+    from perception.scenes import ENV, SCENES
+
+    if scene not in SCENES:
+        raise ValueError(f"unknown scene {scene!r}; scenes: {', '.join(SCENES)}")
+    marker = out / "scene"
+    # a run folder from before scenes were recorded was drawn with the first one
+    started = marker.read_text().strip() if marker.is_file() else (
+        "taxinet-v1" if (out / "slow" / "training.json").is_file() else None)
+    if started is not None and started != scene:
+        raise ValueError(f"{out} was started with scene {started!r}, not {scene!r}: "
+                         "use another --out or the same --scene")
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text(scene + "\n")
+    before = os.environ.get(ENV)
+    os.environ[ENV] = scene
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = before
+
+
 def run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from: Path | None = None,
         calibration: tuple[str, int, int] | None = None, n_test: int = 2000, seed: int = 0, threads: int = 2,
-        stages: Sequence[str] = STAGES, quiet: bool = False) -> dict[str, Any] | None:
-    """Run (or resume) the protocol; returns the model card, or ``None`` if a stage stopped early."""
+        stages: Sequence[str] = STAGES, quiet: bool = False, scene: str | None = None) -> dict[str, Any] | None:
+    """Run (or resume) the protocol; returns the model card, or ``None`` if a stage stopped early. ``scene``
+    (default: the environment's or the shipped one, :func:`perception.scenes.default_scene`) draws the images."""
+    from perception.scenes import default_scene
+
+    scene = scene or default_scene()
+    with use_scene(out, scene):
+        return _run(out, slow_cfg, fast_cfg, slow_from=slow_from, calibration=calibration, n_test=n_test,
+                    seed=seed, threads=threads, stages=stages, quiet=quiet, scene=scene)
+
+
+def _run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from: Path | None,
+         calibration: tuple[str, int, int] | None, n_test: int, seed: int, threads: int,
+         stages: Sequence[str], quiet: bool, scene: str) -> dict[str, Any] | None:
     import torch
 
     from perception.distill import distill
@@ -151,6 +198,7 @@ def run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from:
     }
     fast_cfg_done = DistillConfig(**fast_record["config"])
     card["data"] = data_roles(slow_record, fast_cfg_done, calibration, n_test, seed)
+    card["scene"] = scene
     from perception.distill import validate_fast_tier
 
     # the training record's figures are those of the code that trained it; these are the current code's
@@ -203,6 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--slow-from", type=Path, default=None,
                    help="take the slow model from this assets folder instead of training it")
     p.add_argument("--seed", type=int, default=0, help="seed of data, initialization and order")
+    p.add_argument("--scene", choices=("taxinet-v1", "xplane"), default="xplane",
+                   help="the renderer of every image (perception.scenes); recorded in the run and the card")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--n-test", type=int, default=2000, help="test images for the model card's evaluation")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -255,10 +305,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  checkpoint_every=args.checkpoint_every)
         if args.slow_from is not None and not (args.slow_from / "model_card.json").is_file():
             raise FileNotFoundError(f"--slow-from: {args.slow_from}/model_card.json not found")
+        if args.slow_from is not None:
+            from perception.scenes import scene_of_card
+
+            if scene_of_card(args.slow_from / "model_card.json") != args.scene:
+                raise ValueError(f"--slow-from: {args.slow_from}'s slow model was trained on scene "
+                                 f"{scene_of_card(args.slow_from / 'model_card.json')!r}, not {args.scene!r}")
         if args.n_test < 10:
             raise ValueError("--n-test must be >= 10")
         card = run(out, slow_cfg, fast_cfg, slow_from=args.slow_from, n_test=args.n_test, seed=args.seed,
-                   threads=args.threads, stages=stages, quiet=args.quiet)
+                   threads=args.threads, stages=stages, quiet=args.quiet, scene=args.scene)
     except (ValueError, FileNotFoundError) as exc:
         print(f"edgecloud-train: error: {exc}", file=sys.stderr)
         return 2

@@ -145,6 +145,8 @@ class Poses:
     s: NDArray[np.float64]
     condition: NDArray[np.str_]
     occluder: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    #: X-Plane's cloud type per image (0 clear .. 4 overcast); by default the condition's (``CLOUD_TYPE``)
+    cloud: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     def __post_init__(self) -> None:
         n = self.d.shape[0]
@@ -155,12 +157,17 @@ class Poses:
         bad = set(np.unique(self.condition).tolist()) - set(CONDITIONS)
         if bad:
             raise ValueError(f"unknown condition(s) {sorted(bad)}; known: {', '.join(CONDITIONS)}")
+        if self.cloud.shape != (n,):
+            object.__setattr__(self, "cloud", np.array([CLOUD_TYPE[str(c)] for c in self.condition], dtype=np.int64))
+        elif n and not ((self.cloud >= 0) & (self.cloud <= 4)).all():
+            raise ValueError("cloud types lie in 0..4 (clear, cirrus, scattered, broken, overcast)")
 
     def __len__(self) -> int:
         return int(self.d.shape[0])
 
     def __getitem__(self, idx: slice | NDArray[np.int64]) -> Poses:
-        return Poses(self.d[idx], self.theta[idx], self.s[idx], self.condition[idx], self.occluder[idx])
+        return Poses(self.d[idx], self.theta[idx], self.s[idx], self.condition[idx], self.occluder[idx],
+                     self.cloud[idx])
 
     @property
     def targets(self) -> NDArray[np.float32]:
@@ -190,7 +197,8 @@ def _value_noise(rng: np.random.Generator, size: int, octaves: int) -> Array:
 
 
 class RunwayRenderer:
-    """Render batches of runway images from poses.
+    """Render batches of runway images from poses (scene ``taxinet-v1``: this module's own look, with ``d > 0``
+    right of the centerline; :class:`perception.xplane.XPlaneRenderer` is the scene that imitates X-Plane).
 
     Example::
 
@@ -200,6 +208,11 @@ class RunwayRenderer:
         >>> images.shape, images.dtype
         ((4, 200, 360, 3), dtype('uint8'))
     """
+
+    scene = "taxinet-v1"
+    #: The sign of ``d`` in the kinematics ``d' = D_SIGN * speed * sin(theta)``: here ``d > 0`` is right of
+    #: the line, so a nose turned left (``theta > 0``) makes it shrink.
+    D_SIGN = -1.0
 
     def __init__(self, camera: Camera | None = None, style: RunwayStyle | None = None) -> None:
         self.camera = camera or Camera()
@@ -269,7 +282,7 @@ class RunwayRenderer:
 
         The aircraft rolls at ``speed`` m/s; its heading error follows a smoothed random walk pulled back
         towards the centerline by a proportional steering law (so it weaves, as a TaxiNet run does), and
-        ``d`` integrates the kinematics ``d' = -speed * sin(theta)``. Returns the poses and the frame
+        ``d`` integrates the kinematics ``d' = D_SIGN * speed * sin(theta)``. Returns the poses and the frame
         times in seconds.
         """
         if n < 1 or fps <= 0 or speed < 0:
@@ -281,10 +294,10 @@ class RunwayRenderer:
         rate = 0.0
         for k in range(1, n):
             # heading rate: smoothed noise plus a pull towards the heading that steers back to the line
-            target = np.clip(0.9 * d[k - 1], -theta_max, theta_max)  # deg of heading per m of error
+            target = np.clip(-self.D_SIGN * 0.9 * d[k - 1], -theta_max, theta_max)  # deg per m of error
             rate = 0.9 * rate + 0.1 * (rng.normal(0.0, 12.0) + 0.6 * (target - th[k - 1]))
             th[k] = np.clip(th[k - 1] + rate * dt, -theta_max, theta_max)
-            d[k] = np.clip(d[k - 1] - speed * math.sin(math.radians(th[k])) * dt, -d_max, d_max)
+            d[k] = np.clip(d[k - 1] + self.D_SIGN * speed * math.sin(math.radians(th[k])) * dt, -d_max, d_max)
         s = s0 + speed * dt * np.arange(n, dtype=np.float64)
         if s[-1] > self.style.runway_length:
             raise ValueError(f"the run leaves the runway ({s[-1]:.0f} m > {self.style.runway_length:.0f} m)")

@@ -47,3 +47,42 @@ def test_gap_analysis_prints_and_writes_every_score_in_both_accountings(tmp_path
         assert len(acc["quantiles"]) == len(res["quantile_levels"])
     assert set(res["per_condition"]) <= {"morning", "afternoon", "overcast", "night"}
     assert "Lemma 1" in printed and "Theorem 1" in printed and "Spearman" in printed and "headroom" in printed
+
+
+@pytest.mark.model
+def test_evaluate_a_folder_scores_both_tiers_and_the_zero_baseline_per_condition(tmp_path, capsys):
+    assert main(["generate", "--split", "test", "--n", "12", "--out", str(tmp_path / "frames")]) == 0
+    out = tmp_path / "eval.json"
+    assert main(["evaluate", "--folder", str(tmp_path / "frames"), "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    res = json.loads(out.read_text())
+    labels = read_folder(tmp_path / "frames")
+    assert res["n"] == 12 and set(res["models"]) == {"slow", "fast", "zero"}
+    assert set(res["models"]["slow"]) == {"all", *labels.conditions}
+    zero = res["models"]["zero"]["all"]  # independent of any model: the labels' own RMS
+    assert zero["rmse_d_m"] == pytest.approx(float(np.sqrt(np.mean(labels.d ** 2))))
+    assert zero["rmse_theta_deg"] == pytest.approx(float(np.sqrt(np.mean(labels.theta ** 2))))
+    big = int((np.abs(labels.d) > 0.5).sum())
+    for kind in ("slow", "fast"):
+        r = res["models"][kind]["all"]
+        assert r["sign_frames"] == big and r["sign_right"] >= 0.75 * big  # generated frames are the easy case
+        assert r["rmse_d_m"] < 0.5 * zero["rmse_d_m"]
+    assert "sign of d right" in printed and "zero" in printed
+
+
+def test_evaluate_a_folder_without_labels_exits_2(tmp_path, capsys):
+    (tmp_path / "frames").mkdir()
+    assert main(["evaluate", "--folder", str(tmp_path / "frames")]) == 2
+    assert "has no labels.csv" in capsys.readouterr().err
+
+
+def test_side_by_side_pictures_real_frames_beside_renders_of_their_poses(tmp_path, capsys):
+    from PIL import Image
+
+    assert main(["generate", "--split", "test", "--n", "3", "--scene", "xplane", "--out", str(tmp_path / "f")]) == 0
+    out = tmp_path / "sbs.png"
+    assert main(["side-by-side", "--folder", str(tmp_path / "f"), "--frames", "0,2", "--scene", "xplane",
+                 "--out", str(out)]) == 0
+    assert Image.open(out).size == (720, 400)
+    assert main(["side-by-side", "--folder", str(tmp_path / "f"), "--frames", "5", "--out", str(out)]) == 2
+    assert "frames must lie in 0..2" in capsys.readouterr().err

@@ -45,7 +45,7 @@ def test_generate_zero_and_bad_split():
 
 def test_folder_round_trip(tmp_path):
     images, poses = generate("calibration", 12, renderer=SMALL)
-    csv_path = write_folder(tmp_path, images, poses)
+    csv_path = write_folder(tmp_path, images, poses, d_sign=1.0)
     with csv_path.open() as fh:
         header = next(csv.reader(fh))
     assert tuple(header) == LABEL_COLUMNS
@@ -54,6 +54,9 @@ def test_folder_round_trip(tmp_path):
     np.testing.assert_allclose(folder.d, poses.d, atol=1e-6)
     np.testing.assert_allclose(folder.theta, poses.theta, atol=1e-6)
     np.testing.assert_allclose(folder.targets, poses.targets, atol=1e-6)
+    # a scene whose d is positive right writes TaxiNet's sign (positive left)
+    write_folder(tmp_path / "v1", images, poses, d_sign=-1.0)
+    np.testing.assert_allclose(read_folder(tmp_path / "v1").d, -poses.d, atol=1e-6)
     assert folder.conditions == list(poses.condition)
     for k in (0, 11):  # PNG is lossless
         assert np.array_equal(np.asarray(folder.read_image(k)), images[k])
@@ -92,4 +95,4 @@ def test_folder_errors(tmp_path):
         read_folder(tmp_path)
     images, poses = generate("test", 2, renderer=SMALL)
     with pytest.raises(DatasetError, match="2 images for 1 poses"):
-        write_folder(tmp_path / "o", images, poses[:1])
+        write_folder(tmp_path / "o", images, poses[:1], d_sign=1.0)

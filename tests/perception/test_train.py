@@ -45,3 +45,23 @@ def test_resume_refuses_another_configuration_and_a_missing_checkpoint(tmp_path,
         train(TrainConfig(**{**cfg.__dict__, "lr": 1e-4}), resume=True, quiet=True)
     assert main(["--out", str(tmp_path / "x"), "--slow-epochs", "0"]) == 2
     assert "epochs must be >= 1" in capsys.readouterr().err
+
+
+def test_a_run_draws_its_scene_and_resumes_only_with_it(tmp_path, monkeypatch):
+    import os
+
+    from perception.pipeline import use_scene
+    from perception.scenes import ENV, default_scene
+
+    monkeypatch.delenv(ENV, raising=False)
+    with use_scene(tmp_path / "a", "xplane"):
+        assert default_scene() == "xplane" and os.environ[ENV] == "xplane"  # what worker processes inherit
+    assert ENV not in os.environ and (tmp_path / "a" / "scene").read_text().strip() == "xplane"
+    with pytest.raises(ValueError, match="started with scene 'xplane'"), use_scene(tmp_path / "a", "taxinet-v1"):
+        pass
+    (tmp_path / "old" / "slow").mkdir(parents=True)
+    (tmp_path / "old" / "slow" / "training.json").write_text("{}")  # a run from before scenes were recorded
+    with pytest.raises(ValueError, match="started with scene 'taxinet-v1'"), use_scene(tmp_path / "old", "xplane"):
+        pass
+    with use_scene(tmp_path / "old", "taxinet-v1"):
+        pass
