@@ -9,6 +9,7 @@ Pure Python and NumPy (no model, network or service code), after Ghosh, Chinchal
 * :mod:`selector.calibration`: fitting epsilon, delta, M and the table from paired samples;
 * :mod:`selector.policies`: Fast, Slow, Random, Oracle and Selector, by name;
 * :mod:`selector.cost`: the measured ``c_slow``; :mod:`selector.budget`: budget mode;
+* :mod:`selector.online`: the gap table learned from traffic, and a drift alarm;
 * :mod:`selector.benchmark`: scoring policies on a stream.
 
 Example::
@@ -35,6 +36,7 @@ from selector.cost import CostSnapshot, CostTracker
 from selector.decision import Decision, decide, threshold
 from selector.errors import CalibrationError, ConfigError, SchemaError, SelectorError, UnknownNameError
 from selector.estimators import DNNBound, EmpiricalGap, GapTable, LinearRegressionBound, LossGapEstimator, fit_gap_table
+from selector.online import CusumDetector, OnlineGap, OnlineGapTable
 from selector.policies import (
     FastPolicy,
     OraclePolicy,
@@ -56,6 +58,7 @@ __all__ = [
     "ConfigError",
     "CostSnapshot",
     "CostTracker",
+    "CusumDetector",
     "Costs",
     "DNNBound",
     "Decision",
@@ -65,6 +68,8 @@ __all__ = [
     "Headline",
     "LinearRegressionBound",
     "LossGapEstimator",
+    "OnlineGap",
+    "OnlineGapTable",
     "OraclePolicy",
     "Policy",
     "PolicyRun",
