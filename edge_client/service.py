@@ -131,27 +131,30 @@ class EdgeService:
         self._last_frame: tuple[bytes, str] | None = None
         self._prober: asyncio.Task[None] | None = None
         self._probing = asyncio.Lock()
-        # the configured default must be servable: a bad one fails at start, not on the first frame
-        self.policy(settings.policy, settings.estimator, settings.target_slow_share, _default=True)
+        # the configured default must be servable: a bad one fails at start (SelectorError), not on the
+        # first frame
+        if settings.policy == "selector":
+            self._selector(settings.estimator, settings.target_slow_share)
 
     # -- policies ---------------------------------------------------------------------------------
 
-    def policy(self, name: str, estimator: str, target_share: float | None = None, *,
-               _default: bool = False) -> Policy:
+    def _selector(self, estimator: str, target_share: float | None) -> Policy:
+        """The selector with this estimator and target share, built once; raises
+        :class:`selector.SelectorError` when this calibration cannot serve them."""
+        key = (estimator, target_share)
+        if key not in self._selectors:
+            self._selectors[key] = make_policy("selector", estimator=self.calibration.estimator(estimator),
+                                               name=f"selector:{estimator}", target_share=target_share)
+        return self._selectors[key]
+
+    def policy(self, name: str, estimator: str, target_share: float | None = None) -> Policy:
         """The policy for a request. An estimator or target share that this calibration cannot serve (for
-        instance ``lr_bound`` on a two-sided calibration) raises :class:`InvalidParameter` for a request's
-        override and :class:`selector.SelectorError` for the configured default."""
+        instance ``lr_bound`` on a two-sided calibration) raises :class:`InvalidParameter`."""
         if name == "selector":
-            key = (estimator, target_share)
-            if key not in self._selectors:
-                try:
-                    self._selectors[key] = make_policy("selector", estimator=self.calibration.estimator(estimator),
-                                                       name=f"selector:{estimator}", target_share=target_share)
-                except SelectorError as exc:
-                    if _default:
-                        raise
-                    raise InvalidParameter(str(exc)) from exc
-            return self._selectors[key]
+            try:
+                return self._selector(estimator, target_share)
+            except SelectorError as exc:
+                raise InvalidParameter(str(exc)) from exc
         if name == "random":
             return self._random
         return self._fixed[name]

@@ -51,7 +51,7 @@ from selector import (
     score_actions,
     stream_losses,
 )
-from selector.benchmark import Summary
+from selector.benchmark import Summary, relative_change
 
 __all__ = [
     "LinRegConfig",
@@ -376,8 +376,9 @@ def readings_of_an_improvement(totals: Mapping[str, float], selector: str, *, c_
     r_sel = totals[selector]
     if r_sel >= 0 or any(totals[b] >= 0 for b in baselines):
         raise ValueError("every total reward is negative when costs are positive; got a non-negative one")
-    standard = {b: (r_sel - totals[b]) / abs(totals[b]) for b in baselines}
-    relative = {b: (r_sel - totals[b]) / abs(r_sel) for b in baselines}
+    standard = {b: relative_change(r_sel, totals[b]) for b in baselines}
+    # the other reading divides by the selector's magnitude: -(R_B - R_sel) / |R_sel|
+    relative = {b: -relative_change(totals[b], r_sel) for b in baselines}
     # None: no ceiling (JSON has no infinity)
     ceiling = {b: ((c_fast + c_slow) / c_fast - 1 if c_fast > 0 else None) if b == "slow" else None
                for b in baselines}

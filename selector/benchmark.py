@@ -32,6 +32,7 @@ __all__ = [
     "PolicyRun",
     "Summary",
     "headline",
+    "relative_change",
     "score_actions",
     "summarize",
 ]
@@ -169,7 +170,13 @@ class Headline:
         return dict(self.__dict__)
 
 
-def _relative(a: float, b: float) -> float:
+def relative_change(a: float, b: float) -> float:
+    """``(a - b) / |b|``: how much more ``a`` is than ``b``, relative to ``b`` (the standard reading of "x%
+    higher reward than b"); ``+-inf`` when ``b`` is 0 and ``a`` is not.
+
+    >>> relative_change(-1.0, -2.0), relative_change(-2.0, -1.0)
+    (0.5, -1.0)
+    """
     return (a - b) / abs(b) if b != 0 else (0.0 if a == b else math.copysign(math.inf, a - b))
 
 
@@ -193,5 +200,5 @@ def headline(
     r_sel = totals[selector]
     gap = None
     if oracle is not None and oracle in totals:
-        gap = -_relative(r_sel, totals[oracle])  # (R_oracle - R_selector) / |R_oracle|
-    return Headline(selector, best, _relative(r_sel, totals[best]), gap, slow_share)
+        gap = -relative_change(r_sel, totals[oracle])  # (R_oracle - R_selector) / |R_oracle|
+    return Headline(selector, best, relative_change(r_sel, totals[best]), gap, slow_share)
