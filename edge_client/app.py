@@ -12,12 +12,14 @@ import asyncio
 import contextlib
 import io
 import logging
+import secrets
 import time
 from collections.abc import AsyncIterator
 from typing import Annotated, Any, Literal
 
-from fastapi import FastAPI, Query, Request
+from fastapi import Depends, FastAPI, Query, Request
 from fastapi.responses import Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import BaseModel
 
@@ -25,7 +27,15 @@ from edge_client.cloud import CloudClient
 from edge_client.service import EdgeService, Overrides
 from edge_client.settings import EdgeSettings, EstimatorName, PolicyName
 from serving.body import IMAGE_BODY_OPENAPI, read_image
-from serving.errors import InvalidParameter, NotReady, Overloaded, error_body, install_error_handlers
+from serving.errors import (
+    InvalidParameter,
+    NotFound,
+    NotReady,
+    Overloaded,
+    Unauthorized,
+    error_body,
+    install_error_handlers,
+)
 
 __all__ = ["EdgeInferResponse", "create_app"]
 
@@ -33,7 +43,9 @@ log = logging.getLogger(__name__)
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     s: {"description": d, "content": {"application/json": {"example": error_body(s, c, d)}}}
-    for s, c, d in [(413, "payload_too_large", "body or image too large"),
+    for s, c, d in [(401, "unauthorized", "missing or invalid admin token"),
+                    (404, "not_found", "online learning is off"),
+                    (413, "payload_too_large", "body or image too large"),
                     (415, "unsupported_media_type", "not PNG or JPEG"),
                     (422, "invalid_parameter", "bad image or override"),
                     (503, "not_ready", "model not loaded, or too many requests in flight (Retry-After)")]
@@ -63,6 +75,7 @@ class DecisionOut(BaseModel):
     score_value: float | None = None
     target_share: float | None = None
     score_threshold: float | None = None
+    table_version: int | None = None
 
 
 class EdgeInferResponse(BaseModel):
@@ -98,6 +111,14 @@ class _Metrics:
                                        buckets=buckets)
         self.drops = Counter("edgecloud_edge_frames_dropped", "Zenoh frames replaced by a newer one", ["robot"],
                              registry=r)
+        self.table_version = Gauge("edgecloud_edge_selector_table_version", "version of the learned gap table",
+                                   registry=r)
+        self.online_samples = Gauge("edgecloud_edge_selector_samples", "gap samples learned from (cloud answers "
+                                    "and shadow calls)", registry=r)
+        self.explored = Gauge("edgecloud_edge_selector_explore_calls", "shadow calls answered", registry=r)
+        self.drift_alarm = Gauge("edgecloud_edge_selector_drift_alarm", "1 once the drift alarm has fired", registry=r)
+        self.drift_alarm_time = Gauge("edgecloud_edge_selector_drift_alarm_timestamp_seconds",
+                                      "when the drift alarm fired (0: not fired)", registry=r)
 
     def record(self, service: EdgeService, result: Any, source: str) -> None:
         self.requests.labels(source, "200").inc()
@@ -239,7 +260,42 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     async def prometheus() -> Response:
         """Prometheus metrics."""
         if state["ready"]:
-            metrics.c_slow.set(state["service"].c_slow())
+            svc = state["service"]
+            metrics.c_slow.set(svc.c_slow())
+            if svc.learner is not None:
+                ln = svc.learner
+                alarm = ln.detector.alarm
+                metrics.table_version.set(ln.online.version)
+                metrics.online_samples.set(ln.samples)
+                metrics.explored.set(ln.explored)
+                metrics.drift_alarm.set(1 if alarm else 0)
+                metrics.drift_alarm_time.set(alarm["time"] if alarm else 0)
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    admin = settings.admin_token.get_secret_value().encode() if settings.admin_token is not None else None
+    bearer = HTTPBearer(auto_error=False, description="the edge's admin token (EDGECLOUD_EDGE_ADMIN_TOKEN)")
+
+    def learner() -> Any:
+        svc = service()
+        if svc.learner is None:
+            raise NotFound("online learning is off (EDGECLOUD_EDGE_ONLINE_LEARNING=true turns it on)")
+        return svc.learner
+
+    @app.get("/v1/selector/table", responses={404: _ERRORS[404]})
+    async def selector_table() -> dict[str, Any]:
+        """The learned gap table: its version, rows, evidence per row, the shipped values and the drift alarm."""
+        out: dict[str, Any] = learner().snapshot()
+        return out
+
+    @app.post("/v1/selector/reset", responses={401: _ERRORS[401], 404: _ERRORS[404]})
+    async def selector_reset(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> dict[str, Any]:  # noqa: B008
+        """Forget what was learned (back to the shipped table) and clear the drift alarm. Needs the admin token."""
+        if admin is None:
+            raise Unauthorized("the admin endpoints need EDGECLOUD_EDGE_ADMIN_TOKEN to be set")
+        if creds is None or not secrets.compare_digest(creds.credentials.strip().encode(), admin):
+            raise Unauthorized()
+        ln = learner()
+        ln.reset()
+        return {"status": "reset", "version": ln.online.version}
 
     return app

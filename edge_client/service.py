@@ -25,6 +25,7 @@ import numpy as np
 
 from edge_client.breaker import CircuitBreaker
 from edge_client.cloud import CloudClient, CloudError, CloudPrediction
+from edge_client.learning import Learner
 from edge_client.settings import EdgeSettings
 from perception.preprocess import decode_image
 from selector import (
@@ -37,6 +38,7 @@ from selector import (
     RewardWeights,
     SelectorError,
     make_policy,
+    squared_l2,
 )
 from selector.features import score_name
 from serving.errors import InvalidParameter
@@ -67,9 +69,11 @@ class EdgeResult:
     degraded_reason: str | None
     latency_ms: dict[str, float]
     frame: dict[str, Any] | None = None
+    table_version: int | None = None  # which version of the learned table decided, when one did
 
     def to_dict(self) -> dict[str, Any]:
-        return {"model": self.model, "prediction": self.prediction, "decision": self.decision.to_dict(),
+        decision = self.decision.to_dict() | {"table_version": self.table_version}
+        return {"model": self.model, "prediction": self.prediction, "decision": decision,
                 "fast": self.fast, "slow": self.slow, "degraded": self.degraded,
                 "degraded_reason": self.degraded_reason, "latency_ms": self.latency_ms, "frame": self.frame}
 
@@ -131,6 +135,8 @@ class EdgeService:
         self._last_frame: tuple[bytes, str] | None = None
         self._prober: asyncio.Task[None] | None = None
         self._probing = asyncio.Lock()
+        self.learner = Learner(calibration, settings) if settings.online_learning else None
+        self._shadows: set[asyncio.Task[None]] = set()
         # the configured default must be servable: a bad one fails at start (SelectorError), not on the
         # first frame
         if settings.policy == "selector":
@@ -143,8 +149,10 @@ class EdgeService:
         :class:`selector.SelectorError` when this calibration cannot serve them."""
         key = (estimator, target_share)
         if key not in self._selectors:
-            self._selectors[key] = make_policy("selector", estimator=self.calibration.estimator(estimator),
-                                               name=f"selector:{estimator}", target_share=target_share)
+            est = (self.learner.estimator if self.learner is not None and estimator == "empirical"
+                   else self.calibration.estimator(estimator))
+            self._selectors[key] = make_policy("selector", estimator=est, name=f"selector:{estimator}",
+                                               target_share=target_share)
         return self._selectors[key]
 
     def policy(self, name: str, estimator: str, target_share: float | None = None) -> Policy:
@@ -214,12 +222,20 @@ class EdgeService:
             self._last_frame = sample_frame
         await self.probe()
         self._prober = asyncio.create_task(self._probe_loop(), name="c_slow-prober")
+        if self.learner is not None:
+            self.learner.start()
 
     async def stop(self) -> None:
         if self._prober is not None:
             self._prober.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._prober
+        for task in list(self._shadows):
+            task.cancel()
+        if self._shadows:
+            await asyncio.gather(*self._shadows, return_exceptions=True)
+        if self.learner is not None:
+            await self.learner.stop()
 
     # -- one frame ----------------------------------------------------------------------------------------
 
@@ -257,6 +273,11 @@ class EdgeService:
                 slow = _pred(cp.d_m, cp.theta_deg, *cp.normalized) | {"server_timings": cp.server_timings}
                 used, model = slow, "slow"
                 cloud_ms = 1e3 * cp.round_trip_s
+                if self.learner is not None:
+                    self.learner.observe(self.learner.feature(fp.vector, fp.scores or None),
+                                         squared_l2(fp.normalized, cp.normalized))
+        elif self.learner is not None and self.learner.should_explore(c_slow):
+            self._explore(image, content_type, self.learner.feature(fp.vector, fp.scores or None), fp.normalized)
         t3 = time.perf_counter()
         total = 1e3 * (t3 - t0)
         self.stats.requests += 1
@@ -264,7 +285,30 @@ class EdgeService:
         latency = {"fast_ms": 1e3 * (t1 - t0), "fast_inference_ms": fp.timings.inference_ms,
                    "decision_ms": 1e3 * (t2 - t1), "cloud_ms": cloud_ms, "total_ms": total}
         prediction = {k: v for k, v in used.items() if k not in ("server_timings", "scores")}
-        return EdgeResult(model, prediction, decision, fast, slow, degraded, reason, latency, frame)
+        version = (self.learner.online.version
+                   if self.learner is not None and decision.estimator == "online" else None)
+        return EdgeResult(model, prediction, decision, fast, slow, degraded, reason, latency, frame, version)
+
+    def _explore(self, image: bytes, content_type: str, feature: float, fast_normalized: Any) -> None:
+        """A shadow call in the background: the frame's answer stays the fast one."""
+        learner = self.learner
+        assert learner is not None
+        learner.explore_in_flight += 1
+
+        async def shadow() -> None:
+            try:
+                cp = await self._call_cloud(image, content_type)
+            except CloudError:
+                learner.explore_failed += 1
+            else:
+                learner.explored += 1
+                learner.observe(feature, squared_l2(fast_normalized, cp.normalized), 1.0 / learner.explore_share)
+            finally:
+                learner.explore_in_flight -= 1
+
+        task = asyncio.create_task(shadow(), name="selector-shadow-call")
+        self._shadows.add(task)
+        task.add_done_callback(self._shadows.discard)
 
     # -- telemetry ------------------------------------------------------------------------------------------
 
@@ -281,4 +325,5 @@ class EdgeService:
             "latency_ms_p50": float(np.quantile(lat, 0.5)), "latency_ms_p90": float(np.quantile(lat, 0.9)),
             "latency_ms_p99": float(np.quantile(lat, 0.99)),
             "probes_ok": st.probes_ok, "probes_failed": st.probes_failed,
+            "online": None if self.learner is None else self.learner.snapshot(),
         }

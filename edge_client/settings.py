@@ -58,6 +58,20 @@ class EdgeSettings(BaseSettings):
     random_seed: int = 0
     calibration: Path | None = Field(None, description="selector calibration JSON (default: the shipped one)")
 
+    # learning on the job (edge_client.learning)
+    online_learning: bool = Field(False, description="update the selector's gap table from the cloud's answers")
+    online_half_life: float = Field(2000.0, gt=0, description="samples after which old evidence counts half")
+    online_prior_weight: float = Field(30.0, gt=0, description="the shipped table's value, worth this many samples")
+    online_refit_s: float = Field(1.0, gt=0, description="how often the table is refitted (off the request path)")
+    explore_share: float = Field(0.02, ge=0, le=1, description="share of locally kept frames sent anyway, in "
+                                 "the background (shadow calls; answers unchanged)")
+    explore_max_in_flight: int = Field(2, ge=1, description="shadow calls at once")
+    drift_threshold: float = Field(8.0, gt=0, description="the CUSUM alarm threshold h (standard deviations)")
+    drift_warmup: int = Field(200, ge=2, description="samples that set the residuals' reference")
+    state_dir: Path | None = Field(None, description="where the learned table is kept across restarts")
+    admin_token: SecretStr | None = Field(None, description="bearer token of the admin endpoints (reset the "
+                                          "learned table); without one they are refused")
+
     assets: Path | None = Field(None, description="folder of the shipped models (default: the package's)")
     threads: int = Field(2, ge=1, le=64)
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)

@@ -4,6 +4,7 @@
 
     ServiceError                 status   code
     ├── Unauthorized             401      unauthorized
+    ├── NotFound                 404      not_found
     ├── PayloadTooLarge          413      payload_too_large
     ├── UnsupportedMediaType     415      unsupported_media_type
     ├── InvalidImage             422      invalid_image
@@ -34,6 +35,7 @@ __all__ = [
     "NotReady",
     "PayloadTooLarge",
     "ServiceError",
+    "NotFound",
     "Unauthorized",
     "UnsupportedMediaType",
     "error_body",
@@ -58,6 +60,12 @@ class Unauthorized(ServiceError):
 
     def __init__(self, message: str = "missing or invalid bearer token") -> None:
         super().__init__(message, headers={"WWW-Authenticate": "Bearer"})
+
+
+class NotFound(ServiceError):
+    """What was asked for does not exist here (a feature that is switched off, for instance)."""
+
+    status, code = 404, "not_found"
 
 
 class PayloadTooLarge(ServiceError):
