@@ -54,16 +54,29 @@ class TrainConfig:
             raise ValueError("lr must be > 0 and weight_decay >= 0")
 
 
-def _render(split: str, n: int, seed: int, pre: Preprocessor, label: str, quiet: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Render a split and resize it once: uint8 frames at the model's size, and the targets."""
-    frames, targets = [], []
-    bar = _bar(total=n, desc=f"render {label}", unit="img", quiet=quiet)
-    for images, poses in iter_generate(split, n, seed=seed):
-        frames.append(np.stack([pre.resize(im) for im in images]))
-        targets.append(poses.targets)
-        bar.update(len(images))
-    bar.close()
-    return np.concatenate(frames), np.concatenate(targets)
+def _render(split: str, n: int, seed: int, pre: Preprocessor, label: str, quiet: bool,
+            cache: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Render a split and resize it once: uint8 frames at the model's size, and the targets; with ``cache``,
+    kept in that file for a resumed run (reused only for the same split, size, seed and scene)."""
+    from perception.distill import _cached_set
+    from perception.scenes import default_scene
+
+    def build() -> dict[str, np.ndarray]:
+        frames, targets = [], []
+        bar = _bar(total=n, desc=f"render {label}", unit="img", quiet=quiet)
+        for images, poses in iter_generate(split, n, seed=seed):
+            frames.append(np.stack([pre.resize(im) for im in images]))
+            targets.append(poses.targets)
+            bar.update(len(images))
+        bar.close()
+        return {"x": np.concatenate(frames), "y": np.concatenate(targets)}
+
+    if cache is None:
+        data = build()
+    else:
+        meta = {"split": split, "n": n, "seed": seed, "size": [pre.height, pre.width], "scene": default_scene()}
+        data = _cached_set(cache, build, meta)
+    return data["x"], data["y"]
 
 
 def _bar(*, total: int, desc: str, unit: str, quiet: bool) -> Any:
@@ -118,8 +131,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
         print(f"resuming at step {step} of {total}", file=sys.stderr)
 
     t0 = time.perf_counter()
-    x_train, y_train = _render("train", cfg.n_train, cfg.seed, pre, "train", quiet)
-    x_val, y_val = _render("calibration", cfg.n_val, cfg.seed, pre, "val", quiet)
+    x_train, y_train = _render("train", cfg.n_train, cfg.seed, pre, "train", quiet, out / "data_train.npz")
+    x_val, y_val = _render("calibration", cfg.n_val, cfg.seed, pre, "val", quiet, out / "data_val.npz")
     render_s = time.perf_counter() - t0
 
     def save_checkpoint() -> None:
