@@ -66,7 +66,7 @@ class EdgeSettings(BaseSettings):
     explore_share: float = Field(0.02, ge=0, le=1, description="share of locally kept frames sent anyway, in "
                                  "the background (shadow calls; answers unchanged)")
     explore_max_in_flight: int = Field(2, ge=1, description="shadow calls at once")
-    drift_threshold: float = Field(8.0, gt=0, description="the CUSUM alarm threshold h (standard deviations)")
+    drift_threshold: float = Field(10.0, gt=0, description="the CUSUM alarm threshold h (standard deviations)")
     drift_warmup: int = Field(200, ge=2, description="samples that set the residuals' reference")
     state_dir: Path | None = Field(None, description="where the learned table is kept across restarts")
     admin_token: SecretStr | None = Field(None, description="bearer token of the admin endpoints (reset the "

@@ -4,6 +4,7 @@
     edgecloud-loadtest run --edge http://edge:8000 --cloud http://cloud:8001 --token "$TOKEN" \\
         --mode open --rate 20 --frames 1000 --out runs/lt
     edgecloud-loadtest throughput --rates 10 20 40 80
+    edgecloud-loadtest drift --new night             # static vs online vs fresh selectors across a change
 
 ``run`` renders a held-out stream with ground truth, sends every frame once to the cloud (the slow
 reference, for Lemma 1's loss and the oracle's replay), then replays the same stream through the edge once
@@ -140,7 +141,78 @@ def build_parser() -> argparse.ArgumentParser:
     fa.add_argument("--flood", type=_positive(int), default=16, help="clients flooding the cloud")
     fa.add_argument("--out", type=Path, default=Path("runs/faults"), help="folder for the results")
     bs.add_parser("cleanup", help="remove namespaces and links a killed run left behind")
+
+    d = sub.add_parser("drift", help="static, online and freshly calibrated selectors across a change of "
+                       "conditions (offline replay of the shipped models)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    d.add_argument("--new", choices=("night", "overcast", "morning", "afternoon"), default="night",
+                   help="the condition the stream switches to")
+    d.add_argument("--new-scene", choices=("taxinet-v1", "xplane"), default=None,
+                   help="render the frames after the switch (and the fresh calibration's) with this scene: a "
+                        "change of domain, as real frames are for models trained on another renderer")
+    d.add_argument("--day", default="morning,afternoon", help="the conditions of the calibration and of the "
+                   "stream before the switch (comma-separated)")
+    d.add_argument("--cal-frames", type=_positive(int), default=6000,
+                   help="calibration-split frames rendered for both tables (each keeps its conditions)")
+    d.add_argument("--stream-frames", type=_positive(int), default=6000,
+                   help="test-split frames rendered for the stream (day ones, then new ones)")
+    d.add_argument("--lam", type=_positive(float), default=0.015, help="lambda = beta / alpha")
+    d.add_argument("--explore", type=float, default=0.02, help="shadow-call share of the frames kept local")
+    d.add_argument("--half-life", type=_positive(float), default=2000.0, help="the online table's half-life")
+    d.add_argument("--prior-weight", type=_positive(float), default=30.0, help="the shipped values' weight")
+    d.add_argument("--refit-every", type=_positive(int), default=20, help="frames between refits")
+    d.add_argument("--window", type=_positive(int), default=100, help="frames per reported window")
+    d.add_argument("--repeats", type=_positive(int), default=20, help="stationary streams for the false alarms")
+    d.add_argument("--drift-threshold", type=_positive(float), default=10.0, help="the CUSUM threshold h")
+    d.add_argument("--seed", type=int, default=0, help="seed of the frames and of the exploration coin")
+    d.add_argument("--out", type=Path, default=Path("runs/drift"), help="folder for the JSON")
     return p
+
+
+def cmd_drift(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from loadtest.drift import describe, measured_costs, model_pairs, replay
+    from perception.predictor import Predictor
+    from scenarios.report import write_json
+
+    if not 0 <= args.explore < 1:
+        raise ValueError("--explore must lie in [0, 1)")
+    day = tuple(c.strip() for c in args.day.split(",") if c.strip())
+    if args.new in day:
+        raise ValueError(f"--new {args.new} is one of the day conditions {day}")
+    import os
+
+    from perception.scenes import ENV, default_scene
+
+    fast, slow = Predictor.load("fast"), Predictor.load("slow")
+    c_fast, c_slow = measured_costs(fast, slow)
+    shipped = default_scene()
+    new_scene = args.new_scene or shipped
+    cal, stream = {}, {}
+    for name, conds, scene in (("day", day, shipped), ("new", (args.new,), new_scene)):
+        before = os.environ.get(ENV)
+        os.environ[ENV] = scene
+        try:
+            cal[name] = model_pairs(fast, slow, "calibration", 0, args.cal_frames, conds, seed=args.seed)
+            stream[name] = model_pairs(fast, slow, "test", 0, args.stream_frames, conds, seed=args.seed)
+        finally:
+            if before is None:
+                os.environ.pop(ENV, None)
+            else:
+                os.environ[ENV] = before
+    n = min(len(stream["day"]), len(stream["new"]))
+    res = replay(cal["day"], cal["new"], stream["day"].take(np.arange(n)), stream["new"].take(np.arange(n)),
+                 lam=args.lam, c_fast=c_fast, c_slow=c_slow, explore=args.explore, half_life=args.half_life,
+                 prior_weight=args.prior_weight, refit_every=args.refit_every, window=args.window,
+                 repeats=args.repeats, h=args.drift_threshold, seed=args.seed)
+    res["day_conditions"], res["new_condition"] = list(day), args.new
+    res["scenes"] = {"day": shipped, "new": new_scene}
+    print(describe(res))
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(res, args.out / "drift.json")
+    print(f"wrote {args.out / 'drift.json'}")
+    return 0
 
 
 @contextmanager
@@ -447,6 +519,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_testbed(args)
         if args.command == "malformed":
             return cmd_malformed(args)
+        if args.command == "drift":
+            return cmd_drift(args)
         return cmd_run(args) if args.command == "run" else cmd_throughput(args)
     except (ValueError, RuntimeError, TimeoutError, OSError) as exc:  # TestbedError is a RuntimeError
         print(f"edgecloud-loadtest: error: {exc}", file=sys.stderr)

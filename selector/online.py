@@ -19,8 +19,9 @@ of its traffic.
 ``half_life`` updates old samples count half, so the table follows drift; the prior is not forgotten
 (it is the fallback of a row that stops receiving samples).
 
-:class:`CusumDetector` is a two-sided CUSUM on standardized log-ratio residuals ``log((gap + floor) /
-(predicted + floor))``: the alarm says that the calibration the edge started with no longer predicts its
+:class:`CusumDetector` is a two-sided CUSUM on log-ratio residuals ``log((gap + floor) / (predicted +
+floor))``, standardized through the empirical distribution of reference residuals: the alarm says that
+the calibration the edge started with no longer predicts its
 traffic, with the sample index and time at which it fired.
 
 NumPy only, as the rest of the library.
@@ -36,6 +37,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any, ClassVar
 
 import numpy as np
@@ -233,33 +235,44 @@ class OnlineGap:
 class CusumDetector:
     """Two-sided CUSUM on log-ratio residuals of the gap against the calibration's prediction.
 
-    ``z = (log((gap + floor) / (predicted + floor)) - mu) / sigma``, with ``mu`` and ``sigma`` given
-    (``reference``) or measured on the first ``warmup`` samples; ``S+ = max(0, S+ + z - k)``,
-    ``S- = max(0, S- - z - k)``, and the alarm fires when either exceeds ``h``. With the defaults
-    (``k = 0.5``, ``h = 8``) a standard normal residual stream raises a false alarm about once in 19,000
-    samples per side on average (Siegmund's approximation; about once in 9,500 for either side), and a
-    shift of one ``sigma`` is caught in about 16 samples.
+    A residual ``r = log((gap + floor) / (predicted + floor))`` is standardized through the empirical
+    distribution of reference residuals (``reference``: those of the calibration pairs against their
+    table, or the first ``warmup`` residuals of the stream): ``z = Phi^-1(F_ref(r))``, so that ``z`` is
+    standard normal while nothing drifts, whatever the shape of the gaps (they are heavy-tailed: on
+    exponential gaps a plain ``(r - mean) / sd`` doubles the false alarms that the theory below gives).
+    Then ``S+ = max(0, S+ + z - k)``, ``S- = max(0, S- - z - k)``, and the alarm fires when either
+    exceeds ``h``. With the defaults (``k = 0.5``, ``h = 10``) a stationary stream raises a false alarm
+    about once in 140,000 samples per side on average (Siegmund's approximation; once in 70,000 for
+    either side, so about 1.4% of streams of 1,000 samples), and a shift of one standard deviation is
+    caught in about 20 samples.
 
-    >>> d = CusumDetector(reference=(0.0, 1.0))
-    >>> any(d.update(0.0) for _ in range(500)), any(d.update(3.0) for _ in range(20))
+    >>> rng = np.random.default_rng(0)
+    >>> d = CusumDetector(reference=rng.standard_normal(20_000))
+    >>> any(d.update(x) for x in rng.standard_normal(500)), any(d.update(x) for x in rng.normal(3, 1, 20))
     (False, True)
     >>> d.alarm["direction"], d.alarm["index"] < 505
     ('up', True)
     """
 
-    def __init__(self, *, k: float = 0.5, h: float = 8.0, warmup: int = 200, floor: float = 1e-6,
-                 reference: tuple[float, float] | None = None) -> None:
+    def __init__(self, *, k: float = 0.5, h: float = 10.0, warmup: int = 200, floor: float = 1e-6,
+                 reference: ArrayLike | None = None) -> None:
         if not (k >= 0 and h > 0 and floor > 0 and warmup >= 2):
             raise ConfigError("k >= 0, h > 0, floor > 0 and warmup >= 2 are required")
-        if reference is not None and not (math.isfinite(reference[0]) and reference[1] > 0):
-            raise ConfigError("reference must be (mu, sigma > 0)")
         self.k, self.h, self.warmup, self.floor = float(k), float(h), int(warmup), float(floor)
-        self.reference = reference
+        self._ref: np.ndarray | None = None
+        if reference is not None:
+            self.set_reference(reference)
         self._warm: list[float] = []
         self.n = 0
         self.s_hi = 0.0
         self.s_lo = 0.0
         self.alarm: dict[str, Any] | None = None
+
+    def set_reference(self, residuals: ArrayLike) -> None:
+        r = np.sort(np.asarray(residuals, dtype=float).reshape(-1))
+        if r.size < 2 or not np.isfinite(r).all():
+            raise ConfigError("the reference needs at least 2 finite residuals")
+        self._ref = r
 
     def residual(self, gap: float, predicted: float) -> float:
         return math.log((max(float(gap), 0.0) + self.floor) / (max(float(predicted), 0.0) + self.floor))
@@ -268,18 +281,24 @@ class CusumDetector:
         """One realized gap and its prediction; returns whether the alarm fired on this sample."""
         return self.update(self.residual(gap, predicted), now=now)
 
+    def standardize(self, r: float) -> float:
+        assert self._ref is not None
+        ref = self._ref
+        # mid-rank of r among the reference residuals, kept off 0 and 1
+        lo = int(np.searchsorted(ref, r, side="left"))
+        hi = int(np.searchsorted(ref, r, side="right"))
+        u = (0.5 * (lo + hi) + 0.5) / (ref.size + 1)
+        return _NORMAL.inv_cdf(min(max(u, 1e-9), 1 - 1e-9))
+
     def update(self, r: float, *, now: float | None = None) -> bool:
         """One residual; returns whether the alarm fired on this sample (it fires once, until :meth:`reset`)."""
         self.n += 1
-        if self.reference is None:
+        if self._ref is None:
             self._warm.append(float(r))
-            if len(self._warm) < self.warmup:
-                return False
-            sd = float(np.std(self._warm, ddof=1))
-            self.reference = (float(np.mean(self._warm)), sd if sd > 1e-9 else 1e-9)
+            if len(self._warm) >= self.warmup:
+                self.set_reference(self._warm)
             return False
-        mu, sd = self.reference
-        z = (float(r) - mu) / sd
+        z = self.standardize(float(r))
         self.s_hi = max(0.0, self.s_hi + z - self.k)
         self.s_lo = max(0.0, self.s_lo - z - self.k)
         if self.alarm is None and max(self.s_hi, self.s_lo) > self.h:
@@ -294,6 +313,15 @@ class CusumDetector:
         self.s_hi = self.s_lo = 0.0
         self.alarm = None
 
+    @property
+    def reference_size(self) -> int:
+        return 0 if self._ref is None else int(self._ref.size)
+
     def to_dict(self) -> dict[str, Any]:
+        ref = self._ref
         return {"samples": self.n, "s_up": self.s_hi, "s_down": self.s_lo, "h": self.h, "k": self.k,
-                "reference": None if self.reference is None else list(self.reference), "alarm": self.alarm}
+                "reference_residuals": self.reference_size,
+                "reference_median": None if ref is None else float(np.median(ref)), "alarm": self.alarm}
+
+
+_NORMAL = NormalDist()

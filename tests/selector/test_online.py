@@ -143,15 +143,16 @@ def test_the_alarm_rate_and_delay_are_those_cusum_theory_gives():
     k, h = 0.5, 4.0  # a low threshold, so that false alarms are frequent enough to count
     runs, n = 300, 400
     fired = 0
+    ref = rng.standard_normal(50_000)  # its empirical distribution is the standard normal's
     for _ in range(runs):
-        d = CusumDetector(k=k, h=h, reference=(0.0, 1.0))
+        d = CusumDetector(k=k, h=h, reference=ref)
         fired += any(d.update(z) for z in rng.standard_normal(n).tolist())
     arl_two_sided = 1 / (2 / _siegmund_arl(k, h, 0.0))
     expected = 1 - math.exp(-n / arl_two_sided)  # alarms as a renewal process with that mean
     assert abs(fired / runs - expected) < 0.1, (fired / runs, expected)
     delays = []
     for _ in range(200):
-        d = CusumDetector(reference=(0.0, 1.0))
+        d = CusumDetector(h=8.0, reference=ref)
         for i, z in enumerate((rng.standard_normal(200) + 1.0).tolist(), start=1):
             if d.update(z):
                 delays.append(i)
@@ -159,13 +160,32 @@ def test_the_alarm_rate_and_delay_are_those_cusum_theory_gives():
     assert abs(np.mean(delays) - _siegmund_arl(0.5, 8.0, 1.0)) < 2.5 and d.alarm["direction"] == "up"
 
 
-def test_the_reference_is_measured_on_the_warmup_and_the_log_ratio_residual_is_scale_free():
+def test_heavy_tailed_gaps_raise_no_more_false_alarms_than_normal_ones():
+    """Squared errors are heavy-tailed: their log has a long lower tail. Standardized through the reference's
+    empirical distribution they alarm as often as normal residuals do; by mean and sd, about twice as often."""
+    rng = np.random.default_rng(5)
+    runs, n, h = 300, 1000, 8.0
+
+    def rate(reference, stream):
+        fired = 0
+        for _ in range(runs):
+            d = CusumDetector(h=h, reference=reference)
+            fired += any(d.update(x) for x in stream().tolist())
+        return fired / runs
+
+    log_exp = np.log(rng.exponential(1.0, 50_000))
+    normal = rate(rng.standard_normal(50_000), lambda: rng.standard_normal(n))
+    heavy = rate(log_exp, lambda: np.log(rng.exponential(1.0, n)))
+    naive = rate(rng.normal(log_exp.mean(), log_exp.std(), 50_000), lambda: np.log(rng.exponential(1.0, n)))
+    assert abs(heavy - normal) < 0.06 and naive > 1.5 * heavy, (normal, heavy, naive)
+
+
+def test_the_reference_is_taken_from_the_warmup_and_the_log_ratio_residual_is_scale_free():
     rng = np.random.default_rng(4)
     d = CusumDetector(warmup=300)
     for g in rng.lognormal(np.log(0.003), 0.8, 300).tolist():
         assert not d.observe(g, 0.003)
-    mu, sd = d.reference
-    assert abs(mu) < 0.15 and sd == pytest.approx(0.8, rel=0.15)
+    assert d.reference_size == 300 and abs(d.to_dict()["reference_median"]) < 0.15
     fired = [d.observe(g, 0.003, now=1000.0 + i) for i, g in enumerate(rng.lognormal(np.log(0.03), 0.8, 200))]
     assert any(fired) and d.alarm["time"] >= 1000.0 and d.alarm["index"] > 300
     assert d.to_dict()["alarm"] == d.alarm
