@@ -140,7 +140,16 @@ def _run_stack(compose: Compose, steps: Steps, frame: bytes, runs: Path) -> None
         r = compose("--profile", "robot", "run", "--rm", "robot", "edgecloud-robot", "--mode", "client",
                     "--connect", "tcp/zenoh:7447", "--frames", "30", "--fps", "10", "--quiet", timeout=600)
         summary = json.loads(r.stdout[r.stdout.index("{"):])
-        assert summary["answered"] == summary["frames_sent"] == 30, summary
+        # the edge answers every frame it does not replace by a newer one of the same robot (when it falls
+        # behind it keeps the newest): nothing is lost without being counted
+        zenoh = httpx.get(f"{EDGE}/v1/telemetry", timeout=30).json()["zenoh"]
+        assert len(zenoh) == 1, zenoh
+        (robot,) = zenoh.values()
+        assert summary["frames_sent"] == robot["received"] == 30, (summary, robot)
+        assert robot["processed"] + robot["dropped"] == 30 and robot["errors"] == 0, robot
+        assert summary["answered"] == robot["processed"] >= 20, (summary, robot)
+        steps.notes.append(f"  robot: {summary['answered']} of 30 frames answered over Zenoh, {robot['dropped']} "
+                           "replaced by a newer frame while the edge was busy")
 
     with steps("loadtest profile: 24 frames per policy, report on the host"):
         compose("--profile", "loadtest", "run", "--rm", "loadtest", "edgecloud-loadtest", "run", "--edge",
