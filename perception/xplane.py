@@ -37,9 +37,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from perception.runway import RUNWAY_LENGTH, Poses, RunwayRenderer, _value_noise
+from perception.runway import RUNWAY_LENGTH, Poses, RunwayRenderer, RunwayStyle, _value_noise
 
-__all__ = ["XPlaneCamera", "XPlaneRenderer", "XPlaneStyle"]
+__all__ = ["MWH04", "XPlaneCamera", "XPlaneRenderer"]
 
 Array = NDArray[np.float32]
 
@@ -75,16 +75,10 @@ class XPlaneCamera:
         return math.degrees(2 * math.atan(0.5 / self.focal_frac))
 
 
-@dataclass(frozen=True)
-class XPlaneStyle:
-    """MWH runway 04: 30.5 m wide, 2982 m long, FAA precision markings (module docstring)."""
-
-    runway_width: float = 30.48
-    runway_length: float = RUNWAY_LENGTH
-    stripe_length: float = 36.6
-    stripe_gap: float = 24.4
-    edge_line_width: float = 0.91
-    texture_seed: int = 11
+#: MWH runway 04: 30.5 m wide, 2982 m long, FAA precision markings (module docstring). The centerline's
+#: width is drawn per image, so ``centerline_width`` is not used.
+MWH04 = RunwayStyle(runway_width=30.48, runway_length=RUNWAY_LENGTH, stripe_length=36.6, stripe_gap=24.4,
+                    edge_line_width=0.91, texture_seed=11)
 
 
 def _segments_mask(X: NDArray[np.floating[Any]], Y: NDArray[np.floating[Any]],
@@ -150,20 +144,19 @@ class XPlaneRenderer(RunwayRenderer):
     #: TaxiNet's sign: ``d > 0`` is left of the centerline, so a nose turned left (``theta > 0``) makes it grow.
     D_SIGN = 1.0
 
-    def __init__(self, camera: XPlaneCamera | None = None, style: XPlaneStyle | None = None, *,
+    def __init__(self, camera: XPlaneCamera | None = None, style: RunwayStyle | None = None, *,
                  randomize: bool = True) -> None:
         self.xcam = camera or XPlaneCamera()
-        self.xstyle = style or XPlaneStyle()
-        # the base class's names, for what every renderer offers (image size, runway length)
+        self.style = style or MWH04
+        # the base class's name, for what every renderer offers (the image size)
         self.camera = self.xcam  # type: ignore[assignment]
-        self.style = self.xstyle  # type: ignore[assignment]
         self.randomize = randomize
         c = self.xcam
         self._u = np.broadcast_to((np.arange(c.width, dtype=np.float32) - (c.width - 1) / 2)[None, :],
                                   (c.height_px, c.width))
         self._v = np.broadcast_to((np.arange(c.height_px, dtype=np.float32) - (c.height_px - 1) / 2)[:, None],
                                   (c.height_px, c.width))
-        st = self.xstyle
+        st = self.style
         rng = np.random.default_rng(st.texture_seed)
         self._tex = _value_noise(rng, 512, 7)  # fine asphalt and terrain grain
         self._patch = _value_noise(rng, 256, 3)  # patches: terrain colour, wear, rubber density
@@ -200,7 +193,7 @@ class XPlaneRenderer(RunwayRenderer):
         return nose, np.broadcast_to(shade, nose.shape).astype(np.float32), gear
 
     def _light_positions(self) -> dict[str, NDArray[np.float64]]:
-        st = self.xstyle
+        st = self.style
         half = st.runway_width / 2 + 0.6
         xs = np.arange(0.0, st.runway_length + 1, 61.0)  # edge lights every 200 ft
         edge = np.concatenate([np.column_stack([xs, np.full_like(xs, half)]),
@@ -259,7 +252,7 @@ class XPlaneRenderer(RunwayRenderer):
         return (c.width - 1) / 2 + f * float(rel @ rt) / z, (c.height_px - 1) / 2 + f * float(rel @ dn) / z
 
     def _render_xplane(self, poses: Poses, i: int, rng: np.random.Generator, noise: bool) -> NDArray[np.uint8]:
-        c, st = self.xcam, self.xstyle
+        c, st = self.xcam, self.style
         cond = str(poses.condition[i])
         cloud = int(poses.cloud[i])
         night = cond == "night"
