@@ -189,12 +189,13 @@ def _print_folder(res: dict[str, Any]) -> None:
     if res["d_sign_to_taxinet"] != 1.0:
         print(f"the models were trained on scene {res['scene']}, whose d is positive right of the centerline: "
               "their d is read with the opposite sign, TaxiNet's (positive left)")
-    print(f"{'model':<6} {'condition':<10} {'n':>4} {'RMSE d (m)':>11} {'RMSE theta (deg)':>17} {'MSE (norm.)':>12} "
-          f"{'sign of d right':>16}")
+    w = max(6, *(len(k) for k in res["models"]))
+    print(f"{'model':<{w}} {'condition':<10} {'n':>4} {'RMSE d (m)':>11} {'RMSE theta (deg)':>17} "
+          f"{'MSE (norm.)':>12} {'sign of d right':>16}")
     for kind, per in res["models"].items():
         for cond, r in per.items():
             sign = f"{r['sign_right']}/{r['sign_frames']}" if r["sign_frames"] else "-"
-            print(f"{kind:<6} {cond:<10} {r['n']:>4} {r['rmse_d_m']:>11.3f} {r['rmse_theta_deg']:>17.3f} "
+            print(f"{kind:<{w}} {cond:<10} {r['n']:>4} {r['rmse_d_m']:>11.3f} {r['rmse_theta_deg']:>17.3f} "
                   f"{r['mse_normalized']:>12.5f} {sign:>16}")
     v = res["fast_vs_slow_rmse"]
     print(f"fast tier's RMSE vs the slow model's: d {100 * v['d']:+.1f}%, theta {100 * v['theta']:+.1f}% "

@@ -31,10 +31,14 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from perception.distill import DistillConfig
+from perception.errors import DatasetError
 from perception.train import TrainConfig
+
+if TYPE_CHECKING:
+    from perception.finetune import FinetuneConfig
 
 __all__ = ["STAGES", "data_roles", "main", "run"]
 
@@ -281,6 +285,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of the gap head's loss on the trunk (0: the trunk ignores it)")
     g.add_argument("--workers", type=int, default=f.workers, help="processes rendering the training images")
     g.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (both models)")
+    from perception.finetune import FinetuneConfig
+
+    ft = FinetuneConfig(folder="", base="")
+    g = p.add_argument_group("fine-tuning on a folder (perception.finetune)")
+    g.add_argument("--folder", default=None,
+                   help="a labelled TaxiNet-format folder: after the stages above, fine-tune both tiers on it, "
+                        "re-quantize and recalibrate; the result goes to OUT/finetune/assets")
+    g.add_argument("--from-shipped", action="store_true",
+                   help="with --folder: start from the installed models instead of running the stages above")
+    g.add_argument("--ft-epochs", type=int, default=ft.epochs, help="passes over the folder's train part")
+    g.add_argument("--ft-batch-size", type=int, default=ft.batch_size, help="images per step")
+    g.add_argument("--ft-slow-lr", type=float, default=ft.slow_lr, help="peak learning rate of the slow model")
+    g.add_argument("--ft-fast-lr", type=float, default=ft.fast_lr, help="peak learning rate of the fast tier")
+    g.add_argument("--ft-replay", type=float, default=ft.replay,
+                   help="generated frames mixed in per folder frame, against forgetting")
+    g.add_argument("--ft-holdout", type=float, default=ft.holdout,
+                   help="share of the folder held out: half for the selector's calibration, half for evaluation")
+    g.add_argument("--ft-block", type=int, default=ft.block,
+                   help="consecutive frames of an episode that stay together in one part of the split")
+    g.add_argument("--ft-cal-min", type=int, default=ft.cal_min,
+                   help="with fewer calibration frames than this, generated calibration images are added")
+    g.add_argument("--ft-cal-synthetic", type=int, default=ft.cal_synthetic,
+                   help="how many generated calibration images are then added")
     return p
 
 
@@ -311,23 +338,64 @@ def main(argv: Sequence[str] | None = None) -> int:
             if scene_of_card(args.slow_from / "model_card.json") != args.scene:
                 raise ValueError(f"--slow-from: {args.slow_from}'s slow model was trained on scene "
                                  f"{scene_of_card(args.slow_from / 'model_card.json')!r}, not {args.scene!r}")
-        if args.n_test < 10:
-            raise ValueError("--n-test must be >= 10")
-        card = run(out, slow_cfg, fast_cfg, slow_from=args.slow_from, n_test=args.n_test, seed=args.seed,
-                   threads=args.threads, stages=stages, quiet=args.quiet, scene=args.scene)
-    except (ValueError, FileNotFoundError) as exc:
+        if args.n_test < 10 and not (args.n_test == 0 and args.from_shipped):
+            raise ValueError("--n-test must be >= 10 (or 0 with --from-shipped: no synthetic test evaluation)")
+        if args.from_shipped and not args.folder:
+            raise ValueError("--from-shipped needs --folder (it names where fine-tuning starts)")
+        if args.folder:
+            from perception.dataset import read_folder
+
+            read_folder(args.folder)  # a missing or malformed folder fails now, not after hours of training
+        card = None
+        if not args.from_shipped:
+            card = run(out, slow_cfg, fast_cfg, slow_from=args.slow_from, n_test=args.n_test, seed=args.seed,
+                       threads=args.threads, stages=stages, quiet=args.quiet, scene=args.scene)
+            if card is None:
+                print(f"stopped before the end (a stage was left out or stopped); run it again to continue ({out})",
+                      file=sys.stderr)
+                return 1
+            ev = card.get("evaluation", {}).get("models", {})
+            for kind in ("slow", "fast"):
+                if kind in ev:
+                    print(f"{kind}: test MSE (normalized) {ev[kind]['all']['mse_normalized']:.5f}")
+            print(f"models, card and calibration in {out / 'assets'}; install with: edgecloud-perception install "
+                  f"--from {out / 'assets'}")
+        if args.folder:
+            from perception.finetune import FinetuneConfig
+            from perception.models import ASSETS
+
+            base = ASSETS if args.from_shipped else out / "assets"
+            ft_cfg = FinetuneConfig(folder=str(args.folder), base=str(base), out=str(out / "finetune"),
+                                    holdout=args.ft_holdout, block=args.ft_block, epochs=args.ft_epochs,
+                                    batch_size=args.ft_batch_size, slow_lr=args.ft_slow_lr,
+                                    fast_lr=args.ft_fast_lr, replay=args.ft_replay, cal_min=args.ft_cal_min,
+                                    cal_synthetic=args.ft_cal_synthetic, seed=args.seed, threads=args.threads)
+            return _finetune(ft_cfg, n_test=args.n_test, workers=args.workers, quiet=args.quiet)
+    except (ValueError, FileNotFoundError, DatasetError) as exc:
         print(f"edgecloud-train: error: {exc}", file=sys.stderr)
         return 2
-    if card is None:
-        print(f"stopped before the end (a stage was left out or stopped); run it again to continue ({out})",
-              file=sys.stderr)
-        return 1
-    ev = card.get("evaluation", {}).get("models", {})
-    for kind in ("slow", "fast"):
-        if kind in ev:
-            print(f"{kind}: test MSE (normalized) {ev[kind]['all']['mse_normalized']:.5f}")
-    print(f"models, card and calibration in {out / 'assets'}; install with: edgecloud-perception install "
-          f"--from {out / 'assets'}")
+    return 0
+
+
+def _finetune(cfg: FinetuneConfig, *, n_test: int, workers: int, quiet: bool) -> int:
+    from perception.cli import SIGN_MIN_D_M, _print_folder
+    from perception.finetune import finetune
+    from perception.scenes import scene_of_card
+
+    with use_scene(Path(cfg.out), scene_of_card(Path(cfg.base) / "model_card.json")):
+        card = finetune(cfg, n_test=n_test, workers=workers, quiet=quiet)
+    ft = card["finetune"]
+    held = ft["heldout"]
+    f, s = held["models"]["finetuned.fast"]["all"], held["models"]["finetuned.slow"]["all"]
+    print(f"fine-tuned on {ft['frames']['train']} frames of {cfg.folder} (+{ft['replay_frames']} generated); "
+          f"calibrated on {ft['frames']['calibration']}; evaluated on the {held['n']} held out below")
+    _print_folder({"folder": f"{cfg.folder} (evaluation part)", "n": held["n"], "sign_min_d_m": SIGN_MIN_D_M,
+                   "d_sign_to_taxinet": 1.0, "models": held["models"],
+                   "fast_vs_slow_rmse": {"d": f["rmse_d_m"] / s["rmse_d_m"] - 1,
+                                         "theta": f["rmse_theta_deg"] / s["rmse_theta_deg"] - 1}})
+    assets = Path(cfg.out) / "assets"
+    print(f"models, card, calibration and split in {assets}; install with: edgecloud-perception install "
+          f"--from {assets}")
     return 0
 
 

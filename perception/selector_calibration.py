@@ -27,7 +27,8 @@ from perception.predictor import Predictor
 from perception.runway import LABEL_BOX
 from selector import Calibration, calibrate, physical_loss_bound, squared_l2
 
-__all__ = ["CALIBRATION_IMAGES", "LABEL_BOX", "calibrate_selector", "flip_outputs", "paired_outputs"]
+__all__ = ["CALIBRATION_IMAGES", "LABEL_BOX", "calibrate_on_pairs", "calibrate_selector", "flip_outputs",
+           "paired_outputs"]
 
 #: ``(split, first image, count)`` of the selector's calibration pairs.
 CALIBRATION_IMAGES = ("calibration", 4000, 4000)
@@ -74,21 +75,30 @@ def scores_of(pairs: dict[str, NDArray[Any]]) -> dict[str, NDArray[np.float64]]:
     return {k[len("score:"):]: v for k, v in pairs.items() if k.startswith("score:")}
 
 
+def calibrate_on_pairs(pairs: dict[str, NDArray[Any]], fast: Predictor, slow: Predictor, *, delta: float = 0.05,
+                       score: str = "gap_head", n_bins: int = 24, min_count: int = 50,
+                       metadata: dict[str, Any] | None = None) -> Calibration:
+    """The selector's calibration from paired outputs (``y_fast``, ``y_slow``, ``y_true`` and the fast tier's
+    ``score:<name>`` arrays, as :func:`paired_outputs` returns them) of held-out frames."""
+    gap = squared_l2(pairs["y_fast"], pairs["y_slow"])
+    scores = scores_of(pairs)
+    feature = f"score:{score}" if score in scores else "sq_norm"
+    return calibrate(
+        pairs["y_fast"], pairs["y_slow"], pairs["y_true"], delta=delta, relation="two_sided", finite_sample=True,
+        M=physical_loss_bound(*LABEL_BOX), feature=feature, method="isotonic", n_bins=n_bins, min_count=min_count,
+        scores=scores, source=fast.identity if feature.startswith("score:") else None,
+        metadata=(metadata or {}) | {
+            "outputs": "normalized (d/10, theta/30), clipped to the label box", "fast": fast.identity,
+            "slow": slow.identity, "M_observed_max": float(gap.max()), "mean_loss_gap": float(gap.mean())},
+    )
+
+
 def calibrate_selector(fast: Predictor, slow: Predictor, *, images: tuple[str, int, int] = CALIBRATION_IMAGES,
                        seed: int = 0, delta: float = 0.05, score: str = "gap_head", n_bins: int = 24,
                        min_count: int = 50) -> tuple[Calibration, dict[str, NDArray[Any]]]:
     """Fit the selector's calibration on ``images``; returns it and the pairs it was fitted on."""
     split, start, n = images
     pairs = paired_outputs(fast, slow, split, start, n, seed=seed)
-    gap = squared_l2(pairs["y_fast"], pairs["y_slow"])
-    scores = scores_of(pairs)
-    feature = f"score:{score}" if score in scores else "sq_norm"
-    cal = calibrate(
-        pairs["y_fast"], pairs["y_slow"], pairs["y_true"], delta=delta, relation="two_sided", finite_sample=True,
-        M=physical_loss_bound(*LABEL_BOX), feature=feature, method="isotonic", n_bins=n_bins, min_count=min_count,
-        scores=scores, source=fast.identity if feature.startswith("score:") else None,
-        metadata={"split": split, "start": start, "n": n, "seed": seed, "outputs": "normalized (d/10, theta/30), "
-                  "clipped to the label box", "fast": fast.identity, "slow": slow.identity,
-                  "M_observed_max": float(gap.max()), "mean_loss_gap": float(gap.mean())},
-    )
+    cal = calibrate_on_pairs(pairs, fast, slow, delta=delta, score=score, n_bins=n_bins, min_count=min_count,
+                             metadata={"split": split, "start": start, "n": n, "seed": seed})
     return cal, pairs
