@@ -166,13 +166,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--drift-threshold", type=_positive(float), default=10.0, help="the CUSUM threshold h")
     d.add_argument("--seed", type=int, default=0, help="seed of the frames and of the exploration coin")
     d.add_argument("--out", type=Path, default=Path("runs/drift"), help="folder for the JSON")
+    d.add_argument("--live", action="store_true",
+                   help="run the three selectors as live edges (each with its cloud, started here) on the same "
+                        "PNG frames over HTTP, instead of the offline replay")
+    d.add_argument("--live-frames", type=_positive(int), default=1500,
+                   help="with --live: day frames, then as many of the new condition")
+    d.add_argument("--poll-every", type=_positive(int), default=10,
+                   help="with --live: frames between two reads of the online edge's telemetry")
     return p
 
 
 def cmd_drift(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from loadtest.drift import describe, measured_costs, model_pairs, replay
+    from loadtest.drift import describe, measured_costs, model_pairs, replay, scene_env
     from perception.predictor import Predictor
     from scenarios.report import write_json
 
@@ -181,26 +188,19 @@ def cmd_drift(args: argparse.Namespace) -> int:
     day = tuple(c.strip() for c in args.day.split(",") if c.strip())
     if args.new in day:
         raise ValueError(f"--new {args.new} is one of the day conditions {day}")
-    import os
-
-    from perception.scenes import ENV, default_scene
+    from perception.scenes import default_scene
 
     fast, slow = Predictor.load("fast"), Predictor.load("slow")
-    c_fast, c_slow = measured_costs(fast, slow)
     shipped = default_scene()
     new_scene = args.new_scene or shipped
+    if args.live:
+        return _drift_live(args, fast, slow, day, (shipped, new_scene))
+    c_fast, c_slow = measured_costs(fast, slow)
     cal, stream = {}, {}
     for name, conds, scene in (("day", day, shipped), ("new", (args.new,), new_scene)):
-        before = os.environ.get(ENV)
-        os.environ[ENV] = scene
-        try:
+        with scene_env(scene):
             cal[name] = model_pairs(fast, slow, "calibration", 0, args.cal_frames, conds, seed=args.seed)
             stream[name] = model_pairs(fast, slow, "test", 0, args.stream_frames, conds, seed=args.seed)
-        finally:
-            if before is None:
-                os.environ.pop(ENV, None)
-            else:
-                os.environ[ENV] = before
     n = min(len(stream["day"]), len(stream["new"]))
     res = replay(cal["day"], cal["new"], stream["day"].take(np.arange(n)), stream["new"].take(np.arange(n)),
                  lam=args.lam, c_fast=c_fast, c_slow=c_slow, explore=args.explore, half_life=args.half_life,
@@ -212,6 +212,42 @@ def cmd_drift(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(res, args.out / "drift.json")
     print(f"wrote {args.out / 'drift.json'}")
+    return 0
+
+
+def _drift_live(args: argparse.Namespace, fast: Any, slow: Any, day: tuple[str, ...],
+                scenes: tuple[str, str]) -> int:
+    import json
+
+    from loadtest.drift import describe
+    from loadtest.drift_live import calibration_for, live_drift, render_stream, run_edge
+    from scenarios.report import write_json
+
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    cal_day = calibration_for(fast, slow, day, args.cal_frames, out / "calibration_day.json", seed=args.seed,
+                              scene=scenes[0])
+    cal_new = calibration_for(fast, slow, (args.new,), args.cal_frames, out / f"calibration_{args.new}.json",
+                              seed=args.seed, scene=scenes[1])
+    stream = render_stream(slow, day, args.new, args.live_frames, seed=args.seed, scenes=scenes)
+    print(f"calibrations and {len(stream)} frames ready in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    runs = []
+    for name, cal, online in (("static", cal_day, False), ("online", cal_day, True), ("fresh", cal_new, False)):
+        t = time.perf_counter()
+        runs.append(run_edge(name, stream, calibration=cal, online=online, lam=args.lam, explore=args.explore,
+                             h=args.drift_threshold, logs=out / "logs", poll_every=args.poll_every))
+        print(f"{name}: {len(stream)} frames through a live edge in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+    res = live_drift(runs, stream, lam=args.lam, window=args.window)
+    res |= {"explore": args.explore, "day_conditions": list(day), "new_condition": args.new,
+            "scenes": {"day": scenes[0], "new": scenes[1]}, "poll_every": args.poll_every,
+            "policy_note": "three edges in turn, ONLINE_LEARNING false / true / false",
+            "day_mean_gap": json.loads(cal_day.read_text())["metadata"]["mean_loss_gap"],
+            "new_mean_gap": json.loads(cal_new.read_text())["metadata"]["mean_loss_gap"]}
+    print(describe(res))
+    print(f"(the alarm's frame is known to {args.poll_every} frames: the telemetry is read that often)")
+    write_json(res, out / "drift_live.json")
+    print(f"wrote {out / 'drift_live.json'}")
     return 0
 
 

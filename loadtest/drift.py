@@ -21,6 +21,9 @@ streams (day frames only, resampled) of the same length.
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,7 +33,26 @@ from numpy.typing import NDArray
 from selector import GapTable, fit_gap_table
 from selector.online import CusumDetector, OnlineGapTable
 
-__all__ = ["Pairs", "describe", "measured_costs", "model_pairs", "replay", "run_policy", "within"]
+__all__ = ["Pairs", "describe", "measured_costs", "model_pairs", "replay", "run_policy", "scene_env", "within"]
+
+
+@contextmanager
+def scene_env(scene: str | None) -> Iterator[None]:
+    """Draw the frames of this block with ``scene`` (``None``: the default scene)."""
+    from perception.scenes import ENV
+
+    if scene is None:
+        yield
+        return
+    before = os.environ.get(ENV)
+    os.environ[ENV] = scene
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = before
 
 
 @dataclass(frozen=True)
@@ -168,7 +190,9 @@ def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs,
 
 
 def describe(res: dict[str, Any]) -> str:
-    lines = [f"stream: {res['switch_at']} day frames, then {res['frames'] - res['switch_at']} of the new condition; "
+    where = "live services, " if res.get("live") else ""
+    lines = [f"stream ({where}{res.get('policy_note', 'offline replay')}): {res['switch_at']} day frames, then "
+             f"{res['frames'] - res['switch_at']} of the new condition; "
              f"lambda {res['lam']:g}, c_fast {1e3 * res['c_fast_s']:.1f} ms, c_slow {1e3 * res['c_slow_s']:.1f} ms; "
              f"mean gap on calibration frames: day {res['day_mean_gap']:.3g}, new {res['new_mean_gap']:.3g}",
              f"reward per frame after the switch, by window of {res['window']} frames (Lemma 1 accounting):",
@@ -185,8 +209,9 @@ def describe(res: dict[str, Any]) -> str:
     al = res["alarm_after"]
     lines.append("drift alarm: " + ("none" if al is None else
                                     (f"{al} frames after the switch" if al >= 0 else f"{-al} frames BEFORE it")))
-    lines.append(f"false alarms over {res['stationary_runs']} stationary day streams of {res['frames']} frames: "
-                 f"{res['false_alarm_runs']}")
+    if "stationary_runs" in res:
+        lines.append(f"false alarms over {res['stationary_runs']} stationary day streams of {res['frames']} "
+                     f"frames: {res['false_alarm_runs']}")
     lines.append(f"exploration: {res['shadow_calls']} shadow calls ({100 * res['shadow_share']:.2f}% of frames, "
                  f"setting {100 * res['explore']:.1f}% of the frames kept local), "
                  f"{1e3 * res['exploration_cost_s_per_frame']:.2f} ms of cloud time per frame, no added latency")
