@@ -12,6 +12,8 @@ from typing import Any
 
 import httpx
 
+from serving.http import client_limits, post_retrying_stale
+
 __all__ = ["CloudClient", "CloudError", "CloudPrediction"]
 
 
@@ -40,9 +42,11 @@ class CloudClient:
             base_url=base_url.rstrip("/"),
             headers={"Authorization": f"Bearer {token}"},
             timeout=httpx.Timeout(read_timeout, connect=connect_timeout),
-            limits=httpx.Limits(max_connections=16, max_keepalive_connections=8),
+            limits=client_limits(16, 8),
             transport=transport,
         )
+        #: requests sent again after their pooled connection was closed under them (serving.http)
+        self.resent = 0
 
     async def aclose(self) -> None:
         await self._client.aclose()
@@ -50,13 +54,15 @@ class CloudClient:
     async def infer(self, image: bytes, content_type: str = "image/png") -> CloudPrediction:
         t0 = time.perf_counter()
         try:
-            r = await self._client.post("/v1/infer", content=image, headers={"content-type": content_type})
+            r, resent = await post_retrying_stale(self._client, "/v1/infer", content=image,
+                                                  headers={"content-type": content_type})
         except httpx.TimeoutException as exc:
             raise CloudError("timeout", type(exc).__name__) from None
         except httpx.ConnectError as exc:
             raise CloudError("refused", str(exc) or "connection failed") from None
         except httpx.HTTPError as exc:
             raise CloudError("transport", f"{type(exc).__name__}: {exc}") from None
+        self.resent += resent
         rtt = time.perf_counter() - t0
         if r.status_code >= 500:
             raise CloudError("http_5xx", f"cloud answered {r.status_code}")

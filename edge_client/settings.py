@@ -7,9 +7,9 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
-from serving.zenoh_util import ZenohSettings
+from serving.settings import ServiceSettings
 
 __all__ = ["DEFAULT_LAM", "EdgeSettings"]
 
@@ -23,7 +23,7 @@ PolicyName = Literal["selector", "fast", "slow", "random"]
 EstimatorName = Literal["empirical", "dnn_bound", "lr_bound"]
 
 
-class EdgeSettings(BaseSettings):
+class EdgeSettings(ServiceSettings):
     """Example::
 
         EDGECLOUD_EDGE_CLOUD_URL=http://cloud:8001 EDGECLOUD_EDGE_CLOUD_TOKEN=s3cret edgecloud-edge
@@ -31,7 +31,6 @@ class EdgeSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="EDGECLOUD_EDGE_", extra="forbid")
 
-    host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
     cloud_url: str = "http://127.0.0.1:8001"
     cloud_token: SecretStr = Field(..., description="the cloud's bearer token; never logged")
@@ -72,18 +71,7 @@ class EdgeSettings(BaseSettings):
     admin_token: SecretStr | None = Field(None, description="bearer token of the admin endpoints (reset the "
                                           "learned table); without one they are refused")
 
-    assets: Path | None = Field(None, description="folder of the shipped models (default: the package's)")
-    threads: int = Field(2, ge=1, le=64)
-    max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)
     max_in_flight: int = Field(32, ge=1, description="HTTP requests admitted at once; more get a 503 to retry")
-    max_pixels: int = Field(40_000_000, ge=64)
-
-    zenoh_enabled: bool = False
-    zenoh_mode: str = "peer"
-    zenoh_connect: list[str] = Field(default_factory=list)
-    zenoh_listen: list[str] = Field(default_factory=list)
-    telemetry_period_s: float = Field(1.0, gt=0)
-    log_level: str = "info"
 
     @field_validator("lam")
     @classmethod
@@ -92,13 +80,3 @@ class EdgeSettings(BaseSettings):
             raise ValueError("lam must be finite")
         return v
 
-    @field_validator("zenoh_mode")
-    @classmethod
-    def _mode(cls, v: str) -> str:
-        if v not in ("peer", "client", "router"):
-            raise ValueError("zenoh_mode must be peer, client or router")
-        return v
-
-    @property
-    def zenoh(self) -> ZenohSettings:
-        return ZenohSettings(self.zenoh_mode, tuple(self.zenoh_connect), tuple(self.zenoh_listen))

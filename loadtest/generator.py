@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from loadtest.stream import Frame
+from serving.http import client_limits, post_retrying_stale
 
 __all__ = ["Load", "Record", "drive", "poisson_arrivals", "run_load"]
 
@@ -120,6 +121,7 @@ class Record:
     edge_total_ms: float | None = None
     fast_ms: float | None = None
     cloud_ms: float | None = None
+    resent: int = 0  # sent again after the pooled connection closed under it (serving.http)
 
     @property
     def ok(self) -> bool:
@@ -185,8 +187,8 @@ class _Run:
         rec = Record(self.run, seq, f.index, scheduled, sent, 0.0, 0)
         t = time.perf_counter()
         try:
-            r = await client.post(self.url, content=f.data, params=self.params,
-                                  headers={"content-type": f.content_type})
+            r, rec.resent = await post_retrying_stale(client, self.url, content=f.data, params=self.params,
+                                                      headers={"content-type": f.content_type})
             rec.latency_s = time.perf_counter() - t
             rec.status = r.status_code
             if r.status_code == 200:
@@ -255,9 +257,9 @@ async def run_load(
         raise ValueError("no frames to send")
     own = client is None
     if own:
-        conns = load.concurrency if load.mode == "closed" else 512
+        conns = load.concurrency if load.mode == "closed" and load.concurrency is not None else 512
         client = httpx.AsyncClient(timeout=httpx.Timeout(timeout, connect=min(5.0, timeout)),
-                                   limits=httpx.Limits(max_connections=conns, max_keepalive_connections=conns))
+                                   limits=client_limits(conns))
     state = _Run(run, url, frames, dict(params or {}))
 
     async def one(seq: int, scheduled: float) -> None:

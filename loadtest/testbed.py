@@ -189,7 +189,7 @@ class Testbed:
 
     def start(self, *, logs: str | Path, edge_env: Mapping[str, str] | None = None,
               cloud_env: Mapping[str, str] | None = None, startup_timeout: float = 180.0,
-              log_level: str = "warning") -> str:
+              log_level: str = "info") -> str:
         """Start the cloud in its namespace, then the edge in its own; returns the cloud's token."""
         import secrets
         import sys

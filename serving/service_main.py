@@ -1,0 +1,38 @@
+"""The command line of both services (``edgecloud-edge``, ``edgecloud-cloud``): settings from the
+environment, ``--host`` and ``--port`` over them, logging, and uvicorn with the settings' keep-alive."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from pydantic import ValidationError
+
+from serving.settings import ServiceSettings
+
+__all__ = ["serve"]
+
+
+def serve(prog: str, description: str, settings_cls: type[ServiceSettings], create_app: Callable[[Any], Any],
+          argv: Sequence[str] | None = None) -> int:
+    prefix = str(settings_cls.model_config.get("env_prefix", ""))
+    p = argparse.ArgumentParser(prog=prog, description=f"{description} Settings come from {prefix}* environment "
+                                "variables; the flags override host and port.")
+    p.add_argument("--host", help=f"bind address ({prefix}HOST)")
+    p.add_argument("--port", type=int, help=f"port ({prefix}PORT)")
+    args = p.parse_args(argv)
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    try:
+        settings = settings_cls(**overrides)
+    except ValidationError as exc:
+        print(f"{prog}: invalid settings:\n{exc}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    import uvicorn
+
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,
+                access_log=False, timeout_keep_alive=int(round(settings.keep_alive_s)))
+    return 0
