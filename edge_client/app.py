@@ -25,10 +25,9 @@ from pydantic import BaseModel
 
 from edge_client.cloud import CloudClient
 from edge_client.service import EdgeService, Overrides
-from edge_client.settings import EdgeSettings, EstimatorName, PolicyName
+from edge_client.settings import EdgeSettings
 from serving.body import IMAGE_BODY_OPENAPI, read_image
 from serving.errors import (
-    InvalidParameter,
     NotFound,
     NotReady,
     Overloaded,
@@ -207,16 +206,10 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     @app.post("/v1/infer", response_model=EdgeInferResponse, responses=_ERRORS, openapi_extra=IMAGE_BODY_OPENAPI)
     async def infer(
         request: Request,
-        policy: Annotated[PolicyName | None, Query(description="selector, fast, slow or random")] = None,
-        estimator: Annotated[EstimatorName | None, Query(description="empirical, dnn_bound or lr_bound")] = None,
-        lam: Annotated[float | None, Query(gt=0, description="lambda = beta / alpha, per second of c_slow")] = None,
-        target_share: Annotated[float | None, Query(ge=0, le=1, description="instead of lambda: the share of "
-                                                    "frames to offload (selector only)")] = None,
+        overrides: Annotated[Overrides, Query()],
     ) -> dict[str, Any]:
         """Answer one frame (PNG/JPEG body or multipart upload) with the fast model and, if it pays, the cloud."""
         svc = service()
-        if lam is not None and lam == float("inf"):
-            raise InvalidParameter("lam must be finite")
         if state["in_flight"] >= settings.max_in_flight:  # shed load instead of queueing without bound
             metrics.rejected.inc()
             state["rejected"] += 1
@@ -227,7 +220,7 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
             ctype = request.headers.get("content-type", "image/png").split(";")[0].strip().lower()
             if ctype == "multipart/form-data":
                 ctype = "image/png" if data[:4] == b"\x89PNG" else "image/jpeg"
-            result = await svc.infer(data, ctype, Overrides(policy, estimator, lam, target_share))
+            result = await svc.infer(data, ctype, overrides)
         finally:
             state["in_flight"] -= 1
         metrics.record(svc, result, "http")

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from selector import SERVING_POLICIES
 from serving.local import free_port, local_deployment
 
 __all__ = ["main"]
@@ -101,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lighting of the run streamed over Zenoh")
     p.add_argument("--http-condition", choices=["morning", "afternoon", "overcast", "night"], default="night",
                    help="lighting of the run sent over HTTP")
-    p.add_argument("--policy", choices=["selector", "fast", "slow", "random"], default="selector")
+    p.add_argument("--policy", choices=SERVING_POLICIES, default="selector")
     p.add_argument("--startup-timeout", type=float, default=180.0, help="seconds to wait for the services")
     p.add_argument("--logs", default="runs/demo", help="folder for the services' logs")
     p.add_argument("--json", help="also write the summary to this file")

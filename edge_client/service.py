@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from edge_client.breaker import CircuitBreaker
 from edge_client.cloud import CloudClient, CloudError, CloudPrediction
@@ -41,6 +42,7 @@ from selector import (
     squared_l2,
 )
 from selector.features import score_name
+from selector.policies import ServingEstimator, ServingPolicy
 from serving.errors import InvalidParameter
 
 __all__ = ["EdgeResult", "EdgeService", "Overrides", "check_calibration"]
@@ -48,14 +50,21 @@ __all__ = ["EdgeResult", "EdgeService", "Overrides", "check_calibration"]
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class Overrides:
-    """Per-request choices, like a router's model string; ``None`` keeps the service default."""
+class Overrides(BaseModel):
+    """Per-request choices, like a router's model string; ``None`` keeps the service default.
 
-    policy: str | None = None
-    estimator: str | None = None
-    lam: float | None = None
-    target_share: float | None = None
+    The one definition of what a request may override: the HTTP endpoint reads it from the query string (a
+    FastAPI query model), the Zenoh bridge from a frame's attachment (``model_validate``); both refuse the
+    same values with the same ``invalid_parameter`` error."""
+
+    model_config = ConfigDict(frozen=True, extra="ignore")
+
+    policy: ServingPolicy | None = Field(default=None, description="selector, fast, slow or random")
+    estimator: ServingEstimator | None = Field(default=None, description="empirical, dnn_bound or lr_bound")
+    lam: float | None = Field(default=None, gt=0, allow_inf_nan=False,
+                              description="lambda = beta / alpha, per second of c_slow")
+    target_share: float | None = Field(default=None, ge=0, le=1, description="instead of lambda: the share of frames "
+                                       "to offload (selector only)")
 
 
 @dataclass

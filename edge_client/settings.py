@@ -9,6 +9,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import SettingsConfigDict
 
+from selector.policies import ServingEstimator, ServingPolicy
 from serving.settings import ServiceSettings
 
 __all__ = ["DEFAULT_LAM", "EdgeSettings"]
@@ -19,8 +20,8 @@ __all__ = ["DEFAULT_LAM", "EdgeSettings"]
 #: lies inside the range of the shipped table's expected gaps (1.4e-4 to 2.1e-3; see README, "The DNN scenario").
 DEFAULT_LAM = 0.015
 
-PolicyName = Literal["selector", "fast", "slow", "random"]
-EstimatorName = Literal["empirical", "dnn_bound", "lr_bound"]
+PolicyName = ServingPolicy
+EstimatorName = ServingEstimator
 
 
 class EdgeSettings(ServiceSettings):

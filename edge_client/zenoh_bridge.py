@@ -15,15 +15,13 @@ import asyncio
 import contextlib
 import json
 import logging
-import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, get_args
+from typing import Any
 
 from edge_client.service import EdgeService, Overrides
-from edge_client.settings import EdgeSettings, EstimatorName, PolicyName
-from perception.errors import InputError
-from serving.errors import InvalidParameter
+from edge_client.settings import EdgeSettings
+from serving.errors import PayloadTooLarge, classify, error_body
 from serving.zenoh_util import (
     EDGE_TELEMETRY,
     FrameHeader,
@@ -134,22 +132,20 @@ class ZenohBridge:
                                      "frame_id": header.frame_id if header else None,
                                      "capture_ts": header.capture_ts if header else None}
             try:
+                if len(payload) > self.settings.max_body_bytes:
+                    raise PayloadTooLarge(f"frame of {len(payload)} bytes exceeds the limit of "
+                                          f"{self.settings.max_body_bytes} bytes")
                 overrides = _overrides(header)
                 result = await self.service.infer(payload, _content_type(payload), overrides, frame=frame)
                 body = result.to_dict()
                 if self.metrics is not None:
                     self.metrics.record(self.service, result, "zenoh")
-            except (InvalidOverride, InvalidParameter) as exc:
+            except Exception as exc:  # answer every frame, as HTTP would (one mapping), and keep the worker alive
+                status, code, message, _ = classify(exc)
+                if status >= 500:
+                    log.exception("frame from %s failed", robot)
                 slot.errors += 1
-                body = {"error": {"status": 422, "code": "invalid_parameter", "message": str(exc)}, "frame": frame}
-            except InputError as exc:
-                slot.errors += 1
-                body = {"error": {"status": 422, "code": "invalid_image", "message": str(exc)}, "frame": frame}
-            except Exception as exc:  # answer every frame, keep the worker alive
-                log.exception("frame from %s failed", robot)
-                slot.errors += 1
-                body = {"error": {"status": 500, "code": "internal_error", "message": type(exc).__name__},
-                        "frame": frame}
+                body = error_body(status, code, message) | {"frame": frame}
             slot.processed += 1
             body["frame"]["answered_ts"] = time.time()
             self._publisher(results_key(robot)).put(
@@ -169,21 +165,10 @@ class ZenohBridge:
             self._publisher(EDGE_TELEMETRY).put(json.dumps(base | {"robots": per_robot}))
 
 
-class InvalidOverride(ValueError):
-    """A frame header's policy, estimator or lambda is not one the edge accepts."""
-
-
 def _overrides(header: FrameHeader | None) -> Overrides:
-    """The per-frame overrides of a header, validated as the HTTP endpoint validates its query."""
+    """The per-frame overrides of a header, validated by the model the HTTP endpoint's query uses (raises
+    :class:`pydantic.ValidationError`, an ``invalid_parameter`` like HTTP's)."""
     if header is None:
         return Overrides()
-    if header.policy is not None and header.policy not in get_args(PolicyName):
-        raise InvalidOverride(f"policy must be one of {', '.join(get_args(PolicyName))}, not {header.policy!r}")
-    if header.estimator is not None and header.estimator not in get_args(EstimatorName):
-        raise InvalidOverride(f"estimator must be one of {', '.join(get_args(EstimatorName))}, "
-                              f"not {header.estimator!r}")
-    if header.lam is not None and not (header.lam > 0 and math.isfinite(header.lam)):
-        raise InvalidOverride(f"lam must be a finite number > 0, not {header.lam!r}")
-    if header.target_share is not None and not 0 <= header.target_share <= 1:
-        raise InvalidOverride(f"target_share must lie in [0, 1], not {header.target_share!r}")
-    return Overrides(header.policy, header.estimator, header.lam, header.target_share)
+    return Overrides.model_validate({"policy": header.policy, "estimator": header.estimator, "lam": header.lam,
+                                     "target_share": header.target_share})

@@ -35,17 +35,25 @@ POLICIES = ("fast", "slow", "random", "selector:empirical", "selector:dnn_bound"
 
 
 def _policy_params(spec: str, lam: float) -> dict[str, str]:
+    from pydantic import ValidationError
+
+    from edge_client.service import Overrides
+    from selector import SERVING_ESTIMATORS, SERVING_POLICIES
+
     policy, _, estimator = spec.partition(":")
-    if policy not in ("fast", "slow", "random", "selector"):
-        raise ValueError(f"unknown policy {spec!r}; use fast, slow, random or selector:<estimator>")
+    if policy not in SERVING_POLICIES:
+        raise ValueError(f"unknown policy {spec!r}; use {', '.join(p for p in SERVING_POLICIES if p != 'selector')} "
+                         "or selector:<estimator>")
     if estimator and policy != "selector":
         raise ValueError(f"{spec!r}: only the selector takes an estimator")
-    if policy == "selector" and estimator not in ("empirical", "dnn_bound", "lr_bound"):
-        raise ValueError(f"{spec!r}: the estimator must be empirical, dnn_bound or lr_bound")
-    p = {"policy": policy, "lam": repr(lam)}
-    if estimator:
-        p["estimator"] = estimator
-    return p
+    if policy == "selector" and estimator not in SERVING_ESTIMATORS:
+        raise ValueError(f"{spec!r}: the estimator must be one of {', '.join(SERVING_ESTIMATORS)}")
+    try:  # the edge's own model of a request's overrides: what it would refuse is refused here
+        o = Overrides.model_validate({"policy": policy, "estimator": estimator or None, "lam": lam})
+    except ValidationError as exc:
+        raise ValueError(f"{spec!r}: {exc.errors()[0]['msg']}") from None
+    return {k: repr(v) if isinstance(v, float) else str(v)
+            for k, v in o.model_dump(exclude_none=True).items()}
 
 
 def _positive(kind: type) -> Any:

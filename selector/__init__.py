@@ -38,11 +38,15 @@ from selector.errors import CalibrationError, ConfigError, SchemaError, Selector
 from selector.estimators import DNNBound, EmpiricalGap, GapTable, LinearRegressionBound, LossGapEstimator, fit_gap_table
 from selector.online import CusumDetector, OnlineGap, OnlineGapTable
 from selector.policies import (
+    SERVING_ESTIMATORS,
+    SERVING_POLICIES,
     FastPolicy,
     OraclePolicy,
     Policy,
     RandomPolicy,
     SelectorPolicy,
+    ServingEstimator,
+    ServingPolicy,
     SlowPolicy,
     available_policies,
     make_policy,
@@ -81,6 +85,10 @@ __all__ = [
     "SlowPolicy",
     "Summary",
     "UnknownNameError",
+    "SERVING_ESTIMATORS",
+    "SERVING_POLICIES",
+    "ServingEstimator",
+    "ServingPolicy",
     "available_policies",
     "calibrate",
     "cost",

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, get_args, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -42,10 +42,21 @@ __all__ = [
     "RandomPolicy",
     "SelectorPolicy",
     "SlowPolicy",
+    "SERVING_ESTIMATORS",
+    "SERVING_POLICIES",
+    "ServingEstimator",
+    "ServingPolicy",
     "available_policies",
     "make_policy",
     "register_policy",
 ]
+
+#: The policies a service answers with, by name (the oracle needs every frame's slow answer: benchmarks only).
+ServingPolicy = Literal["selector", "fast", "slow", "random"]
+#: The loss-gap estimators a service builds for the selector from its calibration (``selector:<name>``).
+ServingEstimator = Literal["empirical", "dnn_bound", "lr_bound"]
+SERVING_POLICIES: tuple[str, ...] = get_args(ServingPolicy)
+SERVING_ESTIMATORS: tuple[str, ...] = get_args(ServingEstimator)
 
 Actions = NDArray[np.int8]
 

@@ -38,6 +38,7 @@ __all__ = [
     "NotFound",
     "Unauthorized",
     "UnsupportedMediaType",
+    "classify",
     "error_body",
     "install_error_handlers",
 ]
@@ -105,25 +106,37 @@ def _respond(status: int, code: str, message: str, headers: dict[str, str] | Non
     return JSONResponse(error_body(status, code, message, **extra), status_code=status, headers=headers)
 
 
+def classify(exc: BaseException) -> tuple[int, str, str, dict[str, str] | None]:
+    """``(status, code, message, headers)`` of an error: the one mapping that the HTTP handlers and the Zenoh
+    bridge's answers both use, so a frame refused over one transport is refused alike over the other."""
+    from pydantic import ValidationError
+
+    from perception.errors import DecodeError, ImageTooLargeError, InputError, UnsupportedFormatError
+
+    if isinstance(exc, ServiceError):
+        return exc.status, exc.code, exc.message, exc.headers
+    if isinstance(exc, ImageTooLargeError):
+        return 413, "image_too_large", str(exc), None
+    if isinstance(exc, UnsupportedFormatError):
+        return 415, "unsupported_image_format", str(exc), None
+    if isinstance(exc, DecodeError | InputError):
+        return 422, "invalid_image", str(exc), None
+    if isinstance(exc, ValidationError):
+        errs = exc.errors()
+        first = errs[0] if errs else {"loc": (), "msg": "invalid value"}
+        return 422, "invalid_parameter", f"{'.'.join(map(str, first.get('loc', ())))}: {first.get('msg', '')}", None
+    return 500, "internal_error", "internal error", None
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Map every error to the one JSON body."""
-    from perception.errors import DecodeError, ImageTooLargeError, UnsupportedFormatError
+    from perception.errors import InputError
 
-    @app.exception_handler(ServiceError)
-    async def _service(_: Request, exc: ServiceError) -> JSONResponse:
-        return _respond(exc.status, exc.code, exc.message, exc.headers)
+    async def _mapped(_: Request, exc: Exception) -> JSONResponse:
+        return _respond(*classify(exc))
 
-    @app.exception_handler(ImageTooLargeError)
-    async def _too_large(_: Request, exc: ImageTooLargeError) -> JSONResponse:
-        return _respond(413, "image_too_large", str(exc))
-
-    @app.exception_handler(UnsupportedFormatError)
-    async def _format(_: Request, exc: UnsupportedFormatError) -> JSONResponse:
-        return _respond(415, "unsupported_image_format", str(exc))
-
-    @app.exception_handler(DecodeError)
-    async def _decode(_: Request, exc: DecodeError) -> JSONResponse:
-        return _respond(422, "invalid_image", str(exc))
+    app.add_exception_handler(ServiceError, _mapped)
+    app.add_exception_handler(InputError, _mapped)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:

@@ -109,3 +109,58 @@ async def test_frames_in_results_out_and_the_newest_frame_wins():
             await asyncio.to_thread(robot.close)
             await bridge.stop()
             await client.aclose()
+
+
+async def test_a_bad_frame_gets_the_same_error_over_zenoh_as_over_http():
+    """One error mapping for both transports: oversized, wrong-type and corrupt payloads and bad overrides."""
+    from tests.service_helpers import edge_app, running
+
+    port = _port()
+    limit = 4096
+    settings = EdgeSettings(cloud_token=TOKEN, zenoh_enabled=True, zenoh_listen=[f"tcp/127.0.0.1:{port}"],
+                            policy="fast", max_body_bytes=limit)
+    cloud = cloud_app()
+    gif = png(size=(8, 8), fmt="GIF")
+    noisy = bytes(range(256)) * 64  # 16 kB: over the limit
+    cases = {"oversized": (noisy, {}), "gif": (gif, {}), "corrupt": (b"\x89PNG not really", {}),
+             "infinite lam": (png(size=(16, 16)), {"lam": float("inf")}),
+             "unknown policy": (png(size=(16, 16)), {"policy": "always"})}
+    async with cloud.router.lifespan_context(cloud):
+        transport = httpx.ASGITransport(app=cloud)
+        http: dict[str, tuple[int, str]] = {}
+        async with running(edge_app(transport, policy="fast", max_body_bytes=limit)) as c:
+            for name, (data, params) in cases.items():
+                r = await c.post("/v1/infer", content=data, params={k: str(v) for k, v in params.items()},
+                                 headers={"content-type": "image/png"})
+                http[name] = (r.status_code, r.json()["error"]["code"])
+        client = CloudClient("http://cloud", TOKEN, transport=transport)
+        service = EdgeService(settings, predictor("fast"), client, calibration())
+        bridge = ZenohBridge(settings, service)
+        await bridge.start()
+        results: dict[int, dict] = {}
+
+        def on_result(sample):  # zenoh thread
+            body = json.loads(sample.payload.to_bytes())
+            results[body["frame"]["frame_id"]] = body
+
+        robot = await asyncio.to_thread(zenoh.open, make_config(ZenohSettings("peer", (f"tcp/127.0.0.1:{port}",))))
+        try:
+            sub = robot.declare_subscriber(results_key("r2"), on_result)
+            pub = robot.declare_publisher(frames_key("r2"))
+            await asyncio.sleep(0.5)
+            zen: dict[str, tuple[int, str]] = {}
+            for k, (name, (data, params)) in enumerate(cases.items()):
+                pub.put(data, attachment=FrameHeader(k, time.time(), **params).encode())
+                await _wait(lambda k=k: k in results)
+                zen[name] = (results[k]["error"]["status"], results[k]["error"]["code"])
+            sub.undeclare()
+            pub.undeclare()
+        finally:
+            await asyncio.to_thread(robot.close)
+            await bridge.stop()
+            await client.aclose()
+    assert http == zen, (http, zen)
+    assert http["oversized"] == (413, "payload_too_large")
+    assert http["gif"] == (415, "unsupported_image_format")
+    assert http["corrupt"] == (422, "invalid_image")
+    assert http["infinite lam"] == http["unknown policy"] == (422, "invalid_parameter")
