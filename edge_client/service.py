@@ -18,7 +18,7 @@ import logging
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -41,6 +41,7 @@ from selector import (
     make_policy,
     squared_l2,
 )
+from selector.cost import Congestion
 from selector.features import score_name
 from selector.policies import ServingEstimator, ServingPolicy
 from serving.errors import InvalidParameter
@@ -120,6 +121,7 @@ class _Stats:
     latencies: deque[float] = field(default_factory=lambda: deque(maxlen=4096))
     probes_ok: int = 0
     probes_failed: int = 0
+    shed: int = 0  # frames the policy would have sent, answered locally: the cloud path was full
 
 
 class EdgeService:
@@ -136,6 +138,8 @@ class EdgeService:
                                    max_age=settings.cost_max_age_s,
                                    # unreachable exactly when the circuit opens: one notion of "down"
                                    failures_to_unreachable=settings.breaker_failures)
+        self.congestion = Congestion(settings.cost_ewma_weight)
+        self.cloud_in_flight = 0
         self.breaker = CircuitBreaker(failures_to_open=settings.breaker_failures, reset_after=settings.breaker_reset_s)
         self.stats = _Stats()
         self._random = RandomPolicy(p=0.5, seed=settings.random_seed)
@@ -179,12 +183,19 @@ class EdgeService:
     # -- the measured cost ------------------------------------------------------------------------------
 
     def c_slow(self) -> float:
-        return self.tracker.estimate(time.monotonic())
+        """The expected latency of a cloud call made now (measured; scaled by the calls in flight unless
+        ``congestion_aware`` is off)."""
+        measured = self.tracker.estimate(time.monotonic())
+        if not self.settings.congestion_aware:
+            return measured
+        return self.congestion.expected(measured, self.cloud_in_flight)
 
     async def _call_cloud(self, image: bytes, content_type: str) -> CloudPrediction:
         now = time.monotonic()
         if not self.breaker.allow(now):
             raise CloudError("circuit_open", "the cloud failed repeatedly; waiting before the next trial")
+        k = self.cloud_in_flight
+        self.cloud_in_flight += 1
         try:
             res = await self.cloud.infer(image, content_type)
         except CloudError as exc:
@@ -192,9 +203,12 @@ class EdgeService:
             self.breaker.failure(t)
             self.tracker.record_failure(now=t, reason=exc.reason)
             raise
+        finally:
+            self.cloud_in_flight -= 1
         t = time.monotonic()
         self.breaker.success(t)
         self.tracker.observe(res.round_trip_s, now=t)
+        self.congestion.observe(k)
         return res
 
     async def probe(self) -> bool:
@@ -263,6 +277,11 @@ class EdgeService:
         weights = RewardWeights.from_lambda(o.lam if o.lam is not None else s.lam)
         c_slow = self.c_slow()
         decision = policy.decide(fp.vector, c_slow, weights, scores=fp.scores or None)
+        if decision.use_slow and self.cloud_in_flight >= s.cloud_max_in_flight:
+            # shed the cloud path before anything is refused: the fast tier answers what the cloud cannot take
+            self.stats.shed += 1
+            decision = replace(decision, model="fast", reason=f"shed: {self.cloud_in_flight} cloud calls in flight "
+                               f"(limit {s.cloud_max_in_flight}); answered by the fast model ({decision.reason})")
         t2 = time.perf_counter()
         d_n, th_n = fp.normalized
         fast = _pred(fp.d_m, fp.theta_deg, d_n, th_n, fp.scores)
@@ -330,6 +349,8 @@ class EdgeService:
             "slow_share": st.slow_ok / st.requests if st.requests else 0.0,
             "fallbacks": st.fallbacks, "fallback_reasons": dict(st.fallback_reasons),
             "c_slow_s": snap.c_slow if math.isfinite(snap.c_slow) else None, "c_slow": snap.to_dict(),
+            "c_slow_now_s": self.c_slow() if math.isfinite(self.c_slow()) else None,
+            "cloud_in_flight": self.cloud_in_flight, "cloud_k_mean": self.congestion.k_mean, "shed": st.shed,
             "breaker": self.breaker.state(time.monotonic()),
             "latency_ms_p50": float(np.quantile(lat, 0.5)), "latency_ms_p90": float(np.quantile(lat, 0.9)),
             "latency_ms_p99": float(np.quantile(lat, 0.99)),

@@ -45,6 +45,10 @@ class EdgeSettings(ServiceSettings):
     cost_ewma_weight: float = Field(0.2, gt=0, le=1)
     cost_window: int = Field(64, ge=1)
     cost_quantile: float = Field(0.9, ge=0, le=1)
+    congestion_aware: bool = Field(True, description="c_slow is the expected latency of a call made now, the "
+                                   "measured one scaled by the calls in flight (selector.cost.Congestion)")
+    cloud_max_in_flight: int = Field(8, ge=1, description="cloud calls at once; a frame the policy would send "
+                                     "beyond it is answered by the fast model (shed, and said so)")
     cost_max_age_s: float = Field(2.0, gt=0, description="a c_slow older than this is refreshed by a probe")
     probe_interval_s: float = Field(0.5, gt=0, description="how often the prober checks for staleness")
 

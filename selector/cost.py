@@ -38,7 +38,7 @@ import numpy as np
 
 from selector.errors import ConfigError
 
-__all__ = ["CostSnapshot", "CostTracker"]
+__all__ = ["Congestion", "CostSnapshot", "CostTracker"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,3 +170,41 @@ class CostTracker:
             last_failure=self._last_failure,
             last_failure_age_s=None if self._last_failure_at is None else max(0.0, float(now) - self._last_failure_at),
         )
+
+
+class Congestion:
+    """The expected latency of a slow call made *now*: the measured ``c_slow`` scaled by the calls in flight.
+
+    The cloud is modelled as processor sharing: a call that shares it with ``k`` others takes ``1 + k`` times
+    its own service time. The measured latencies were taken with ``k_mean`` calls in flight on average (an
+    EWMA of the count at each measured call's start, with the cost tracker's weight), so a call made while
+    ``k`` are in flight is expected to take ``c_slow * (1 + k) / (1 + k_mean)``. When load rises, the
+    threshold ``lambda * c_slow`` rises with it and the selector keeps the frames of lowest expected gap
+    local first: it sheds load by the same rule it offloads by. (A cloud that batches serves concurrent calls
+    better than processor sharing, so this errs towards answering locally.)
+
+    Example::
+
+        >>> c = Congestion()
+        >>> c.observe(0)  # measured calls started with no other in flight
+        >>> round(c.expected(0.04, 3), 3)  # three in flight now: four calls share the cloud
+        0.16
+    """
+
+    def __init__(self, weight: float = 0.2) -> None:
+        if not 0 < weight <= 1:
+            raise ConfigError(f"weight must lie in (0, 1], got {weight!r}")
+        self.weight = weight
+        self.k_mean = 0.0
+        self._seen = False
+
+    def observe(self, k_at_start: int) -> None:
+        """A measured call started while ``k_at_start`` other calls were in flight."""
+        k = float(max(0, k_at_start))
+        self.k_mean = k if not self._seen else (1 - self.weight) * self.k_mean + self.weight * k
+        self._seen = True
+
+    def expected(self, c_slow: float, k_now: int) -> float:
+        if not math.isfinite(c_slow):
+            return c_slow
+        return c_slow * (1.0 + max(0, k_now)) / (1.0 + self.k_mean)

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 
 import httpx
 import pytest
@@ -254,3 +255,55 @@ async def test_past_max_in_flight_requests_get_a_503_with_retry_after_and_nothin
             assert tel == {"in_flight": 0, "rejected": 1, "max_in_flight": 2}
             assert "edgecloud_edge_rejected_total 1.0" in (await c.get("/metrics")).text
             assert (await c.post("/v1/infer?policy=fast", content=png(), headers=PNG)).status_code == 200
+
+
+class HeldCloud(httpx.AsyncBaseTransport):
+    """Forwards to the real cloud once ``release`` is set: calls pile up in flight meanwhile."""
+
+    def __init__(self, real: httpx.AsyncBaseTransport) -> None:
+        self.real = real
+        self.release = asyncio.Event()
+        self.release.set()
+        self.waiting = 0
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        self.waiting += 1
+        try:
+            await self.release.wait()
+        finally:
+            self.waiting -= 1
+        return await self.real.handle_async_request(request)
+
+
+async def test_a_full_cloud_path_is_shed_to_the_fast_tier_and_c_slow_counts_the_calls_in_flight():
+    cloud = cloud_app()
+    async with running(cloud):
+        held = HeldCloud(httpx.ASGITransport(app=cloud))
+        app = edge_app(held, cloud_max_in_flight=2)
+        async with running(app) as c:
+            svc = app.state.state["service"]
+            r = await c.post("/v1/infer?policy=slow", content=png(), headers=PNG)
+            assert r.json()["model"] == "slow"
+            idle = svc.c_slow()
+            held.release.clear()
+            calls = [asyncio.create_task(c.post("/v1/infer?policy=slow", content=png(), headers=PNG))
+                     for _ in range(2)]
+            for _ in range(300):
+                if svc.cloud_in_flight == 2:
+                    break
+                await asyncio.sleep(0.01)
+            assert svc.cloud_in_flight == 2
+            # two calls in flight: a call made now shares the cloud with them (processor sharing)
+            assert svc.c_slow() == pytest.approx(3 * idle)
+            # the policy says slow, the cloud path is full: the fast tier answers, and the record says why
+            r = await c.post("/v1/infer?policy=slow", content=png(), headers=PNG)
+            j = r.json()
+            assert r.status_code == 200 and j["model"] == "fast" and not j["degraded"]
+            assert j["decision"]["model"] == "fast" and j["decision"]["reason"].startswith("shed: 2 cloud calls")
+            held.release.set()
+            assert [x.json()["model"] for x in await asyncio.gather(*calls)] == ["slow", "slow"]
+            tel = (await c.get("/v1/telemetry")).json()
+            assert tel["shed"] == 1 and tel["cloud_in_flight"] == 0
+            # back to idle: the expected latency is the measured one again (the calls started with others
+            # in flight raised the mean count a little: the measured ones already include that much sharing)
+            assert svc.c_slow() <= svc.tracker.estimate(time.monotonic())

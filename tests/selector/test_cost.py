@@ -173,3 +173,18 @@ def test_ewma_matches_closed_form_on_a_long_series():
     weights = w * (1 - w) ** (n - 1 - np.arange(n))
     weights[0] = (1 - w) ** (n - 1)
     assert t.estimate(now=float(n)) == pytest.approx(float(weights @ xs), rel=1e-12)
+
+
+def test_congestion_scales_the_measured_cost_by_the_calls_sharing_the_cloud():
+    from selector.cost import Congestion
+
+    c = Congestion(weight=0.5)
+    assert c.expected(0.04, 0) == pytest.approx(0.04)  # nothing measured with others in flight yet
+    c.observe(0)
+    c.observe(2)  # the last measured call shared the cloud with two others
+    assert c.k_mean == pytest.approx(1.0)
+    assert c.expected(0.04, 1) == pytest.approx(0.04)  # as loaded as the measurements were
+    assert c.expected(0.04, 3) == pytest.approx(0.08)  # twice as many calls sharing: twice as long
+    assert c.expected(math.inf, 3) == math.inf
+    with pytest.raises(ConfigError):
+        Congestion(weight=0.0)
