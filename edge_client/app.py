@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import io
+import json
 import logging
 import secrets
 import time
@@ -30,7 +31,6 @@ from serving.body import IMAGE_BODY_OPENAPI, read_image
 from serving.errors import (
     NotFound,
     NotReady,
-    Overloaded,
     Unauthorized,
     error_body,
     install_error_handlers,
@@ -149,6 +149,40 @@ def _sample_frame() -> tuple[bytes, str]:
     return buf.getvalue(), "image/png"
 
 
+class AdmissionGate:
+    """Admits at most ``limit`` ``POST /v1/infer`` requests at once and refuses the others before anything of
+    them is read: a pure ASGI layer in front of FastAPI, so that a refusal costs no routing, no body, no
+    validation and no serialization (its answer is built once). The refusal is a 503 ``overloaded`` with
+    ``Retry-After: 1`` and ``Connection: close``: the unread body cannot be skipped on a kept-alive HTTP/1.1
+    connection, so the server closes it rather than read a body it would throw away."""
+
+    def __init__(self, app: Any, *, state: dict[str, Any], limit: int, on_refusal: Any = None) -> None:
+        self.app, self.state, self.limit, self.on_refusal = app, state, limit, on_refusal
+        body = json.dumps(error_body(503, "overloaded", f"{limit} requests already in flight; retry shortly")).encode()
+        self._start = {"type": "http.response.start", "status": 503,
+                       "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                   (b"retry-after", b"1"), (b"connection", b"close")]}
+        self._body = {"type": "http.response.body", "body": body}
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or scope["path"] != "/v1/infer" or scope["method"] != "POST":
+            await self.app(scope, receive, send)
+            return
+        st = self.state
+        if st["in_flight"] >= self.limit:
+            st["rejected"] += 1
+            if self.on_refusal is not None:
+                self.on_refusal()
+            await send(self._start)
+            await send(self._body)
+            return
+        st["in_flight"] += 1
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            st["in_flight"] -= 1
+
+
 def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudClient | None = None,
                calibration: Any = None) -> FastAPI:
     metrics = _Metrics()
@@ -195,6 +229,7 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     app = FastAPI(title="edgecloud edge", version="0.1.0", lifespan=lifespan,
                   description="The fast tier and the selector: int8 ResNet-18, offloading when it pays.")
     install_error_handlers(app)
+    app.add_middleware(AdmissionGate, state=state, limit=settings.max_in_flight, on_refusal=metrics.rejected.inc)
     app.state.metrics = metrics
     app.state.state = state
 
@@ -210,19 +245,12 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     ) -> dict[str, Any]:
         """Answer one frame (PNG/JPEG body or multipart upload) with the fast model and, if it pays, the cloud."""
         svc = service()
-        if state["in_flight"] >= settings.max_in_flight:  # shed load instead of queueing without bound
-            metrics.rejected.inc()
-            state["rejected"] += 1
-            raise Overloaded(f"{settings.max_in_flight} requests already in flight; retry shortly")
-        state["in_flight"] += 1
-        try:
-            data = await read_image(request, settings.max_body_bytes)
-            ctype = request.headers.get("content-type", "image/png").split(";")[0].strip().lower()
-            if ctype == "multipart/form-data":
-                ctype = "image/png" if data[:4] == b"\x89PNG" else "image/jpeg"
-            result = await svc.infer(data, ctype, overrides)
-        finally:
-            state["in_flight"] -= 1
+        # admission (max_in_flight) happened before the body was read: AdmissionGate
+        data = await read_image(request, settings.max_body_bytes)
+        ctype = request.headers.get("content-type", "image/png").split(";")[0].strip().lower()
+        if ctype == "multipart/form-data":
+            ctype = "image/png" if data[:4] == b"\x89PNG" else "image/jpeg"
+        result = await svc.infer(data, ctype, overrides)
         metrics.record(svc, result, "http")
         return result.to_dict()
 

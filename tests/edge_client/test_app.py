@@ -246,6 +246,7 @@ async def test_past_max_in_flight_requests_get_a_503_with_retry_after_and_nothin
                     await asyncio.sleep(0.01)
                 r = await c.post("/v1/infer?policy=fast", content=png(), headers=PNG)
                 assert r.status_code == 503 and r.headers["retry-after"] == "1"
+                assert r.headers["connection"] == "close"  # its unread body is not drained
                 assert r.json()["error"]["code"] == "overloaded"
             finally:
                 fast._lock.release()
@@ -307,3 +308,24 @@ async def test_a_full_cloud_path_is_shed_to_the_fast_tier_and_c_slow_counts_the_
             # back to idle: the expected latency is the measured one again (the calls started with others
             # in flight raised the mean count a little: the measured ones already include that much sharing)
             assert svc.c_slow() <= svc.tracker.estimate(time.monotonic())
+
+
+async def test_the_admission_gate_refuses_without_reading_the_request():
+    from edge_client.app import AdmissionGate
+
+    async def app(scope, receive, send):  # pragma: no cover - never reached when refusing
+        raise AssertionError("the app ran")
+
+    async def receive():
+        raise AssertionError("the body was read")
+
+    sent: list[dict] = []
+
+    async def send(message):
+        sent.append(message)
+
+    state = {"in_flight": 4, "rejected": 0}
+    gate = AdmissionGate(app, state=state, limit=4)
+    await gate({"type": "http", "path": "/v1/infer", "method": "POST"}, receive, send)
+    assert sent[0]["status"] == 503 and (b"connection", b"close") in sent[0]["headers"]
+    assert b'"overloaded"' in sent[1]["body"] and state == {"in_flight": 4, "rejected": 1}
