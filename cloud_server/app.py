@@ -24,10 +24,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import BaseModel
 
-from cloud_server.batcher import DynamicBatcher
 from cloud_server.settings import CloudSettings
 from perception.preprocess import decode_image
 from perception.runway import D_NORM, THETA_NORM
+from serving.batcher import DynamicBatcher
 from serving.body import IMAGE_BODY_OPENAPI, read_image
 from serving.errors import NotReady, Unauthorized, error_body, install_error_handlers
 

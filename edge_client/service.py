@@ -18,6 +18,7 @@ import logging
 import math
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -28,6 +29,7 @@ from edge_client.breaker import CircuitBreaker
 from edge_client.cloud import CloudClient, CloudError, CloudPrediction
 from edge_client.learning import Learner
 from edge_client.settings import EdgeSettings
+from perception.predictor import StageTimings
 from perception.preprocess import decode_image
 from selector import (
     Calibration,
@@ -44,6 +46,7 @@ from selector import (
 from selector.cost import Congestion
 from selector.features import score_name
 from selector.policies import ServingEstimator, ServingPolicy
+from serving.batcher import DynamicBatcher
 from serving.errors import InvalidParameter
 
 __all__ = ["EdgeResult", "EdgeService", "Overrides", "check_calibration"]
@@ -150,6 +153,9 @@ class EdgeService:
         self._probing = asyncio.Lock()
         self.learner = Learner(calibration, settings) if settings.online_learning else None
         self._shadows: set[asyncio.Task[None]] = set()
+        self._decode_pool = ThreadPoolExecutor(max_workers=settings.decode_workers, thread_name_prefix="decode")
+        self.batcher: DynamicBatcher | None = None
+        self._batcher_loop: asyncio.AbstractEventLoop | None = None
         # the configured default must be servable: a bad one fails at start (SelectorError), not on the
         # first frame
         if settings.policy == "selector":
@@ -179,6 +185,24 @@ class EdgeService:
         if name == "random":
             return self._random
         return self._fixed[name]
+
+    # -- the fast tier: decode and preprocess in a pool, micro-batched forward passes ------------------------
+
+    def _preprocess(self, image: bytes) -> Any:
+        t = time.perf_counter()
+        x = self.fast.preprocessor(decode_image(image, max_pixels=self.settings.max_pixels))
+        return x, 1e3 * (time.perf_counter() - t)
+
+    async def _fast_predict(self, image: bytes) -> Any:
+        loop = asyncio.get_running_loop()
+        x, pre_ms = await loop.run_in_executor(self._decode_pool, self._preprocess, image)
+        if self.batcher is None or self._batcher_loop is not loop:  # started lazily, on the loop that serves
+            self.batcher = DynamicBatcher(self.fast.infer_tensor, max_size=self.settings.batch_max_size,
+                                          max_wait=self.settings.batch_max_wait_ms / 1e3, queue_limit=1 << 30)
+            self.batcher.start()
+            self._batcher_loop = loop
+        res = await self.batcher.submit(x)
+        return self.fast.prediction(res.output, StageTimings(pre_ms, res.inference_ms, 0.0, res.batch_size))
 
     # -- the measured cost ------------------------------------------------------------------------------
 
@@ -259,6 +283,9 @@ class EdgeService:
             await asyncio.gather(*self._shadows, return_exceptions=True)
         if self.learner is not None:
             await self.learner.stop()
+        if self.batcher is not None:
+            await self.batcher.stop()
+            self.batcher = None
 
     # -- one frame ----------------------------------------------------------------------------------------
 
@@ -268,8 +295,7 @@ class EdgeService:
         o = overrides or Overrides()
         s = self.settings
         t0 = time.perf_counter()
-        pil = await asyncio.to_thread(decode_image, image, max_pixels=s.max_pixels)
-        [fp] = await asyncio.to_thread(self.fast.predict, [pil])
+        fp = await self._fast_predict(image)
         t1 = time.perf_counter()
         self._last_frame = (image, content_type)
         share = o.target_share if o.target_share is not None else s.target_slow_share

@@ -76,6 +76,12 @@ class EdgeSettings(ServiceSettings):
     admin_token: SecretStr | None = Field(None, description="bearer token of the admin endpoints (reset the "
                                           "learned table); without one they are refused")
 
+    batch_max_size: int = Field(8, ge=1, le=256, description="largest micro-batch of the fast tier (1: no "
+                                "batching, one frame per forward pass)")
+    batch_max_wait_ms: float = Field(0.0, ge=0, le=1000, description="longest wait to fill a batch; 0 batches "
+                                     "only the frames already waiting (no latency added at low load)")
+    decode_workers: int = Field(2, ge=1, le=64, description="threads decoding and preprocessing frames, off the "
+                                "event loop")
     max_in_flight: int = Field(32, ge=1, description="HTTP requests admitted at once; more get a 503 to retry")
 
     @field_validator("lam")

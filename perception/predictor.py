@@ -182,6 +182,11 @@ class Predictor:
         y = np.concatenate(parts).astype(np.float64) if parts else np.zeros((0, 2 + len(self.score_names)))
         return y[:, :2], {name: y[:, 2 + k] for k, name in enumerate(self.score_names)}
 
+    def prediction(self, row: NDArray[np.float32], timings: StageTimings) -> Prediction:
+        """One output row of :meth:`infer_tensor` as a :class:`Prediction` (for callers that batch)."""
+        scores = {n: float(row[2 + k]) for k, n in enumerate(self.score_names)}
+        return Prediction(self.kind, float(row[0] * D_NORM), float(row[1] * THETA_NORM), timings, scores)
+
     def predict(self, images: Sequence[ImageInput]) -> list[Prediction]:
         """Predict a batch; raises :class:`perception.errors.InputError` on an unusable image."""
         if not images:

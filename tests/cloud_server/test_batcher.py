@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from cloud_server.batcher import DynamicBatcher
+from serving.batcher import DynamicBatcher
 from serving.errors import Overloaded
 
 pytestmark = pytest.mark.anyio

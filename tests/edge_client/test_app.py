@@ -329,3 +329,31 @@ async def test_the_admission_gate_refuses_without_reading_the_request():
     await gate({"type": "http", "path": "/v1/infer", "method": "POST"}, receive, send)
     assert sent[0]["status"] == 503 and (b"connection", b"close") in sent[0]["headers"]
     assert b'"overloaded"' in sent[1]["body"] and state == {"in_flight": 4, "rejected": 1}
+
+
+@pytest.mark.parametrize("max_size", [1, 8])
+async def test_concurrent_frames_share_the_fast_tiers_forward_passes(max_size):
+    cloud = cloud_app()
+    async with running(cloud):
+        app = edge_app(httpx.ASGITransport(app=cloud), batch_max_size=max_size)
+        async with running(app) as c:
+            svc = app.state.state["service"]
+            assert (await c.post("/v1/infer?policy=fast", content=png(), headers=PNG)).status_code == 200
+            svc.fast._lock.acquire()  # hold the forward pass while five more frames arrive
+            try:
+                calls = [asyncio.create_task(c.post("/v1/infer?policy=fast", content=png(colour=(k, 0, 0)),
+                                                    headers=PNG)) for k in range(5)]
+                for _ in range(300):  # one is in the held forward pass, four wait for the next
+                    if svc.batcher.depth >= 4:
+                        break
+                    await asyncio.sleep(0.01)
+            finally:
+                svc.fast._lock.release()
+            answers = [r.json() for r in await asyncio.gather(*calls)]
+            assert all(a["model"] == "fast" for a in answers)
+            sizes = svc.batcher.last_batch_sizes
+            assert sum(sizes) == 6
+            assert max(sizes) == 1 if max_size == 1 else max(sizes) >= 3
+            # one frame's answer does not depend on the others of its batch
+            alone = (await c.post("/v1/infer?policy=fast", content=png(colour=(3, 0, 0)), headers=PNG)).json()
+            assert alone["prediction"]["d_m"] == pytest.approx(answers[3]["prediction"]["d_m"], abs=1e-4)

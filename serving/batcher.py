@@ -1,4 +1,5 @@
-"""Dynamic batching: concurrent requests grouped into one forward pass.
+"""Dynamic batching: concurrent requests grouped into one forward pass (the cloud's slow model, the edge's fast
+tier).
 
 Requests wait in an asyncio queue; one batcher task takes the first, then keeps taking until the batch has
 ``max_size`` items or ``max_wait`` seconds have passed since the first, and runs the batch in a single
