@@ -33,6 +33,8 @@ def serve(prog: str, description: str, settings_cls: type[ServiceSettings], crea
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     import uvicorn
 
+    standard = settings.http_stack == "standard"
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,
-                access_log=False, timeout_keep_alive=int(round(settings.keep_alive_s)))
+                access_log=False, timeout_keep_alive=int(round(settings.keep_alive_s)),
+                loop="uvloop" if standard else "asyncio", http="httptools" if standard else "h11")
     return 0

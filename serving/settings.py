@@ -4,6 +4,7 @@ input limits, Zenoh and the log level. Each service adds its own fields and its 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings
@@ -20,6 +21,9 @@ class ServiceSettings(BaseSettings):
     keep_alive_s: float = Field(SERVER_KEEP_ALIVE_S, gt=0, le=3600,
                                 description="how long an idle HTTP connection stays open; longer than every "
                                 "client pool's expiry, so that no client sends on a connection being closed")
+    http_stack: Literal["standard", "asyncio"] = Field(
+        "standard", description="standard: uvicorn's uvloop event loop and httptools parser; asyncio: the "
+        "pure-Python asyncio loop and h11 (what uvicorn runs without its standard extra)")
     assets: Path | None = Field(None, description="folder of the shipped models (default: the package's)")
     threads: int = Field(2, ge=1, le=64, description="torch intra-op threads")
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)

@@ -93,3 +93,6 @@ def test_servers_keep_connections_longer_than_clients_pool_them(monkeypatch):
     monkeypatch.setattr("edge_client.app.create_app", lambda settings: object())
     assert edge_main(["--port", "8123"]) == 0
     assert seen["timeout_keep_alive"] == SERVER_KEEP_ALIVE_S and seen["port"] == 8123
+    assert (seen["loop"], seen["http"]) == ("uvloop", "httptools")  # uvicorn[standard]
+    monkeypatch.setenv("EDGECLOUD_EDGE_HTTP_STACK", "asyncio")
+    assert edge_main([]) == 0 and (seen["loop"], seen["http"]) == ("asyncio", "h11")
