@@ -116,6 +116,19 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=_positive(int), default=2, help="torch threads of the raw-model measurement")
     t.add_argument("--out", type=Path, default=Path("runs/throughput"), help="folder for the results")
     t.add_argument("--no-plots", action="store_true", help="skip the PNG figure")
+    t.add_argument("--client", choices=("python", "hey"), default="python",
+                   help="python: our open-loop generator; hey: the Debian package, closed loop at each of "
+                        "--connections, against local deployments it starts")
+    t.add_argument("--connections", type=_positive(int), nargs="+", default=[8, 16, 32, 64],
+                   help="with --client hey: concurrent connections per step")
+    t.add_argument("--requests", type=_positive(int), default=2000, help="with --client hey: requests per step")
+    t.add_argument("--policies", default="fast,selector:empirical", help="with --client hey: policies measured")
+    t.add_argument("--side-by-side", action="store_true",
+                   help="with --client hey: also the configuration before micro-batching and uvicorn[standard] "
+                        "(loadtest.throughput.BEFORE), in the same run")
+    t.add_argument("--soak-requests", type=int, default=0,
+                   help="with --client hey: after the steps, this many requests at the most connections, and the "
+                        "edge's RSS before and after")
     m = sub.add_parser("malformed", help="the corpus of malformed images, at scale, against edge and cloud",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     _target_args(m)
@@ -470,6 +483,8 @@ def cmd_throughput(args: argparse.Namespace) -> int:
     frames = generated_stream(args.frames, seed=11)
     args.out.mkdir(parents=True, exist_ok=True)
     policy = _policy_params(args.policy, DEFAULT_LAM)
+    if args.client == "hey":
+        return _throughput_hey(args, frames.frames)
     with _target(args, args.out) as (edge, _cloud, _token):
         result = measure_throughput(edge, frames.frames, args.rates, seconds=args.seconds, params=policy,
                                     threads=args.threads, timeout=args.timeout, local=not args.edge)
@@ -482,6 +497,26 @@ def cmd_throughput(args: argparse.Namespace) -> int:
 
         plot_throughput(result, args.out / "throughput.png", title=f"edge throughput, policy {args.policy}")
     print(f"\nwrote {args.out}/throughput.json" + ("" if args.no_plots else " and throughput.png"))
+    return 0
+
+
+def _throughput_hey(args: argparse.Namespace, frames: Any) -> int:
+    from loadtest.foreign import HeyMissing, hey_available
+    from loadtest.throughput import BEFORE, capacity_benchmark, format_capacity
+    from scenarios.report import write_json
+
+    if not hey_available():
+        raise HeyMissing("--client hey: hey is not installed (apt-get install hey), or use --client python")
+    if args.edge:
+        raise ValueError("--client hey starts its own deployments (one per configuration): drop --edge")
+    policies = [_policy_params(p.strip(), DEFAULT_LAM) for p in args.policies.split(",") if p.strip()]
+    configs = {"before": BEFORE, "now": {}} if args.side_by_side else {"now": {}}
+    res = capacity_benchmark(frames, configs=configs, policies=policies, concurrencies=args.connections,
+                             requests=args.requests, logs=args.out / "logs", soak_requests=args.soak_requests,
+                             threads=args.threads)
+    write_json(res, args.out / "capacity.json")
+    print(format_capacity(res))
+    print(f"\nwrote {args.out}/capacity.json")
     return 0
 
 

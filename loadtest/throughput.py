@@ -20,7 +20,8 @@ import numpy as np
 from loadtest.generator import Load, Record, run_load
 from loadtest.stream import Frame
 
-__all__ = ["format_throughput", "measure_throughput", "raw_model_rates"]
+__all__ = ["BEFORE", "capacity_benchmark", "format_capacity", "format_throughput", "measure_throughput",
+           "raw_model_rates", "raw_pipeline_rates", "rss_mb"]
 
 
 def _step(records: Sequence[Record]) -> dict[str, Any]:
@@ -92,4 +93,113 @@ def format_throughput(res: Mapping[str, Any]) -> str:
                  f"{res['raw_measured_on']}: {res['raw_model_images_per_s']:.0f} forward/s, "
                  f"{res['raw_decode_preprocess_forward_per_s']:.0f}/s with PNG decoding and preprocessing; "
                  f"edge / raw = {res['edge_over_raw']:.2f} (forward only: {res['edge_over_forward']:.2f})")
+    return "\n".join(lines)
+
+
+#: The edge as it was configured before micro-batching and uvicorn's standard stack: the pure-Python
+#: asyncio loop and h11, one frame per forward pass, one decoding thread. (The admission gate in front of
+#: FastAPI and the congestion-aware c_slow are code, not settings: both configurations have them.)
+BEFORE = {"EDGECLOUD_EDGE_HTTP_STACK": "asyncio", "EDGECLOUD_EDGE_BATCH_MAX_SIZE": "1",
+          "EDGECLOUD_EDGE_DECODE_WORKERS": "1", "EDGECLOUD_CLOUD_HTTP_STACK": "asyncio"}
+
+
+def rss_mb(pid: int) -> float | None:
+    """Resident set size of a process, from ``/proc`` (``None`` where there is none)."""
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def raw_pipeline_rates(frames: Sequence[Frame], *, batch_sizes: Sequence[int] = (1, 8), threads: int = 2,
+                       seconds: float = 3.0) -> dict[str, float]:
+    """Frames per second of decode + preprocess + int8 forward in this process, per batch size."""
+    from perception.predictor import Predictor
+
+    p = Predictor.load("fast", threads=threads)
+    p.warmup()
+    out = {}
+    for b in batch_sizes:
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            p.predict([frames[(n + i) % len(frames)].data for i in range(b)])
+            n += b
+        out[str(b)] = n / (time.perf_counter() - t0)
+    return out
+
+
+def capacity_benchmark(frames: Sequence[Frame], *, configs: Mapping[str, Mapping[str, str]],
+                       policies: Sequence[Mapping[str, str]], concurrencies: Sequence[int], requests: int,
+                       logs: Any, soak_requests: int = 0, threads: int = 2) -> dict[str, Any]:
+    """Every configuration (a local cloud and edge started with its environment) under ``hey`` at each
+    concurrency and policy; then the raw pipeline at the edge's batch sizes on the same machine."""
+    import tempfile
+    from pathlib import Path
+
+    from loadtest.foreign import hey_step
+    from serving.local import local_deployment
+
+    body = Path(tempfile.mkdtemp(prefix="edgecloud-hey-")) / "frame.png"
+    body.write_bytes(frames[0].data)
+    results: dict[str, Any] = {"frame_bytes": len(frames[0].data), "requests_per_step": requests, "configs": {}}
+    for name, env in configs.items():
+        edge_env = {k: v for k, v in env.items() if k.startswith("EDGECLOUD_EDGE_")}
+        cloud_env = {k: v for k, v in env.items() if k.startswith("EDGECLOUD_CLOUD_")}
+        with local_deployment(logs=Path(logs) / name, edge_env=edge_env, cloud_env=cloud_env) as dep:
+            url = f"{dep.edge_url}/v1/infer"
+            hey_step(url, body, content_type="image/png", requests=100, concurrency=4, params={"policy": "fast"})
+            rows = []
+            for params in policies:
+                for c in concurrencies:
+                    row = hey_step(url, body, content_type="image/png", requests=requests, concurrency=c,
+                                   params=params)
+                    rows.append({"policy": dict(params), **row, "edge_rss_mb": rss_mb(dep.edge.pid)})
+            soak = None
+            if soak_requests:
+                before = rss_mb(dep.edge.pid)
+                s = hey_step(url, body, content_type="image/png", requests=soak_requests,
+                             concurrency=max(concurrencies), params=policies[0])
+                soak = {"requests": soak_requests, "concurrency": max(concurrencies), "rss_mb_before": before,
+                        "rss_mb_after": rss_mb(dep.edge.pid), **{k: s[k] for k in ("answered", "refused", "failed")}}
+        results["configs"][name] = {"env": dict(env), "steps": rows, "soak": soak}
+    results["raw_pipeline_per_s"] = raw_pipeline_rates(frames, threads=threads)
+    return results
+
+
+def format_capacity(res: Mapping[str, Any]) -> str:
+    def f(x: Any, spec: str) -> str:
+        return "n/a" if x is None else format(x, spec)
+
+    lines = [f"hey (pinned to one CPU), {res['requests_per_step']} POSTs of a {res['frame_bytes'] / 1e3:.0f} kB "
+             "PNG per step",
+             f"{'config':<8} {'policy':<9} {'conns':>5} {'goodput/s':>9} {'answered':>8} {'503':>6} {'other':>5} "
+             f"{'failed':>6} {'p50 ms':>7} {'p99 ms':>7} {'503 p50 ms':>10} {'RSS MB':>7}"]
+    for name, c in res["configs"].items():
+        for r in c["steps"]:
+            other = sum(r["other_status"].values())
+            lines.append(f"{name:<8} {r['policy'].get('policy', ''):<9} {r['concurrency']:>5} "
+                         f"{r['goodput_rps']:>9.1f} {r['answered']:>8} {r['refused']:>6} {other:>5} {r['failed']:>6} "
+                         f"{f(r['latency_ms_p50'], '.1f'):>7} {f(r['latency_ms_p99'], '.1f'):>7} "
+                         f"{f(r['refusal_ms_p50'], '.1f'):>10} {f(r['edge_rss_mb'], '.0f'):>7}")
+        s = c.get("soak")
+        if s:
+            lines.append(f"{name:<8} soak: {s['requests']} requests at {s['concurrency']} connections, RSS "
+                         f"{f(s['rss_mb_before'], '.0f')} -> {f(s['rss_mb_after'], '.0f')} MB; answered "
+                         f"{s['answered']}, 503 {s['refused']}, failed {s['failed']}")
+    raw = res["raw_pipeline_per_s"]
+    lines.append("raw pipeline in one process (decode + preprocess + int8): "
+                 + ", ".join(f"batch {b}: {v:.0f} frames/s" for b, v in raw.items()))
+    for name, c in res["configs"].items():
+        for pol in sorted({r["policy"].get("policy", "") for r in c["steps"]}):
+            steps = [r for r in c["steps"] if r["policy"].get("policy", "") == pol]
+            cap = max(steps, key=lambda r: r["goodput_rps"])
+            top = max(steps, key=lambda r: r["concurrency"])
+            b = max(raw, key=int)
+            lines.append(f"{name} {pol}: capacity {cap['goodput_rps']:.1f}/s (at {cap['concurrency']} connections); "
+                         f"at {top['concurrency']} connections {top['goodput_rps']:.1f}/s = "
+                         f"{100 * top['goodput_rps'] / max(cap['goodput_rps'], 1e-9):.0f}% of it; vs the raw "
+                         f"pipeline at batch {b}: {100 * cap['goodput_rps'] / raw[b]:.0f}%")
     return "\n".join(lines)
