@@ -33,7 +33,7 @@ def bandwidth_sweep(tb: Testbed, token: str, frames: FrameSet, rates: Sequence[s
                     policies: dict[str, dict[str, str]], lam: float, load: Load, warmup: int = 5,
                     timeout: float = 30.0, quiet: bool = True) -> dict[str, Any]:
     """Per rate (``None`` is the unshaped link): every policy's report figures and the edge's ``c_slow``."""
-    from loadtest.cli import live_runs
+    from loadtest.live import live_runs
 
     weights = RewardWeights.from_lambda(lam)
     settings = []
@@ -88,13 +88,13 @@ def format_sweep(res: dict[str, Any]) -> str:
 
 
 def plot_sweep(res: dict[str, Any], path: str | Path) -> Path:
-    from scenarios.plots import _colours, _pyplot, save_figure
+    from scenarios.plots import policy_colours, pyplot, save_figure
 
-    plt = _pyplot()
+    plt = pyplot()
     rows = [s for s in res["settings"] if s["rate_bps"]]
     x = [s["rate_bps"] / 1e6 for s in rows]
     names = list(rows[0]["policies"]) if rows else []
-    colours = _colours(names)
+    colours = policy_colours(names)
     fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(15, 4.2), dpi=120)
     for k in names:
         if k == "oracle":

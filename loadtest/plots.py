@@ -6,18 +6,18 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from scenarios.plots import _colours, _pyplot, plot_cost_vs_loss, save_figure
+from scenarios.plots import plot_cost_vs_loss, policy_colours, pyplot, save_figure
 
 __all__ = ["plot_report", "plot_throughput"]
 
 
 def plot_report(report: Mapping[str, Any], out: str | Path, *, title: str) -> list[Path]:
     """Cumulative reward, cost vs loss, latency CDFs, slow-call share and, when swept, the lambda curve."""
-    plt = _pyplot()
+    plt = pyplot()
     out = Path(out)
     paths = []
     names = list(report["cumulative_reward"])
-    colours = _colours(names)
+    colours = policy_colours(names)
 
     fig, ax = plt.subplots(figsize=(7.5, 4.5), dpi=120)
     for name, cum in report["cumulative_reward"].items():
@@ -82,7 +82,7 @@ def plot_report(report: Mapping[str, Any], out: str | Path, *, title: str) -> li
 
 def plot_throughput(result: Mapping[str, Any], path: str | Path, *, title: str) -> Path:
     """Achieved throughput and latency percentiles against the offered rate."""
-    plt = _pyplot()
+    plt = pyplot()
     rows = result["rates"]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2), dpi=120)
     offered = [r["offered_rps"] for r in rows]

@@ -10,14 +10,16 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["plot_cost_vs_loss", "plot_cumulative_reward", "plot_sweep_cost_vs_loss", "save_figure"]
+__all__ = ["plot_cost_vs_loss", "plot_cumulative_reward", "plot_sweep_cost_vs_loss", "policy_colours", "pyplot",
+           "save_figure"]
 
 # One colour per benchmark, the same in every figure; selectors and budget variants cycle through the rest.
 _FIXED = {"fast": "tab:blue", "slow": "tab:red", "random": "tab:gray", "oracle": "black"}
 _OTHERS = ["tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"]
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """matplotlib's pyplot on the Agg backend (files only, no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -28,7 +30,7 @@ def _pyplot() -> Any:
 
 def save_figure(fig: Any, path: str | Path) -> Path:
     """Lay out, write (creating the folder) and close a figure: how every figure of the project is saved."""
-    plt = _pyplot()
+    plt = pyplot()
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -37,7 +39,8 @@ def save_figure(fig: Any, path: str | Path) -> Path:
     return path
 
 
-def _colours(names: Sequence[str]) -> dict[str, str]:
+def policy_colours(names: Sequence[str]) -> dict[str, str]:
+    """One colour per policy name: the benchmarks' fixed ones, the others cycling through the rest."""
     out, k = {}, 0
     for n in names:
         if n in _FIXED:
@@ -56,8 +59,8 @@ def plot_cumulative_reward(
     title: str,
 ) -> Path:
     """Figure 2: mean cumulative reward per policy over time, with the 5-95% band across trials."""
-    plt = _pyplot()
-    colours = _colours(list(curves))
+    plt = pyplot()
+    colours = policy_colours(list(curves))
     fig, ax = plt.subplots(figsize=(7.5, 4.5), dpi=120)
     for name, c in curves.items():
         style = "--" if name == "oracle" else "-"
@@ -85,8 +88,8 @@ def plot_cost_vs_loss(
     policy, with bars from the 25th to the 75th percentile of the per-step loss (and cost) where the summary
     has them (``step_loss_p25``/``p75``, ``step_cost_p25``/``p75``): quantiles, so a bar never claims a
     negative loss."""
-    plt = _pyplot()
-    colours = _colours(list(summaries))
+    plt = pyplot()
+    colours = policy_colours(list(summaries))
     fig, ax = plt.subplots(figsize=(6.5, 4.5), dpi=120)
     for name, s in summaries.items():
         x, y = s[cost_key], s[loss_key]
@@ -111,10 +114,10 @@ def plot_sweep_cost_vs_loss(sweep: Mapping[str, Any], path: str | Path, *, title
     Fast and Slow do not depend on lambda (two points); Random routing at every probability is the straight
     line between them; the selector and the oracle trace curves as lambda moves, with bars for the 5-95%
     bootstrap interval of the mean loss where the sweep has them (``loss_ci``)."""
-    plt = _pyplot()
+    plt = pyplot()
     rows = sweep["points"]
     names = [k for k in rows[0]["policies"] if k not in ("fast", "slow", "random")]
-    colours = _colours(["fast", "slow", "random", *names])
+    colours = policy_colours(["fast", "slow", "random", *names])
     fig, ax = plt.subplots(figsize=(7.0, 4.8), dpi=120)
     f, sl = rows[0]["policies"]["fast"], rows[0]["policies"]["slow"]
     ax.plot([f["mean_cost"], sl["mean_cost"]], [f["mean_loss"], sl["mean_loss"]], "--", color=colours["random"],

@@ -87,9 +87,9 @@ def plot_route(res: Any, sc: Any, eps: float, path: Path, *, every: int = 4) -> 
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Rectangle
 
-    from scenarios.plots import _pyplot, save_figure
+    from scenarios.plots import pyplot, save_figure
 
-    plt = _pyplot()
+    plt = pyplot()
     tr, terrain = res.track, sc.terrain
     mu = 1.0 / (1.0 - eps)
     pts = tr.states[:, :2]
@@ -132,9 +132,9 @@ def plot_overview(results: Sequence[Any], sc: Any, path: Path) -> Path:
     import numpy as np
     from matplotlib.colors import ListedColormap
 
-    from scenarios.plots import _pyplot, save_figure
+    from scenarios.plots import pyplot, save_figure
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 7), dpi=120)
     ex = sc.terrain.extent
     im = ax.imshow(sc.terrain.height, origin="lower", extent=ex, cmap="copper")
