@@ -370,12 +370,13 @@ class EdgeService:
         st = self.stats
         lat = np.array(st.latencies) if st.latencies else np.zeros(1)
         snap = self.tracker.snapshot(time.monotonic())
+        c_now = self.c_slow()
         return {
             "ts": time.time(), "requests": st.requests, "slow_calls": st.slow_calls, "slow_ok": st.slow_ok,
             "slow_share": st.slow_ok / st.requests if st.requests else 0.0,
             "fallbacks": st.fallbacks, "fallback_reasons": dict(st.fallback_reasons),
             "c_slow_s": snap.c_slow if math.isfinite(snap.c_slow) else None, "c_slow": snap.to_dict(),
-            "c_slow_now_s": self.c_slow() if math.isfinite(self.c_slow()) else None,
+            "c_slow_now_s": c_now if math.isfinite(c_now) else None,
             "cloud_in_flight": self.cloud_in_flight, "cloud_k_mean": self.congestion.k_mean, "shed": st.shed,
             "breaker": self.breaker.state(time.monotonic()),
             "latency_ms_p50": float(np.quantile(lat, 0.5)), "latency_ms_p90": float(np.quantile(lat, 0.9)),

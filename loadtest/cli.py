@@ -200,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_drift(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from loadtest.drift import describe, measured_costs, model_pairs, replay, scene_env
+    from loadtest.drift import describe, measured_costs, model_pairs, replay
     from perception.predictor import Predictor
     from scenarios.report import write_json
 
@@ -209,7 +209,7 @@ def cmd_drift(args: argparse.Namespace) -> int:
     day = tuple(c.strip() for c in args.day.split(",") if c.strip())
     if args.new in day:
         raise ValueError(f"--new {args.new} is one of the day conditions {day}")
-    from perception.scenes import default_scene
+    from perception.scenes import default_scene, scene_env
 
     fast, slow = Predictor.load("fast"), Predictor.load("slow")
     shipped = default_scene()
@@ -470,6 +470,8 @@ def _throughput_hey(args: argparse.Namespace, frames: Any) -> int:
         raise HeyMissing("--client hey: hey is not installed (apt-get install hey), or use --client python")
     if args.edge:
         raise ValueError("--client hey starts its own deployments (one per configuration): drop --edge")
+    if args.soak_requests < 0:
+        raise ValueError("--soak-requests must be >= 0")
     policies = [_policy_params(p.strip(), DEFAULT_LAM) for p in args.policies.split(",") if p.strip()]
     configs = {"before": BEFORE, "now": {}} if args.side_by_side else {"now": {}}
     res = capacity_benchmark(frames, configs=configs, policies=policies, concurrencies=args.connections,

@@ -21,9 +21,6 @@ streams (day frames only, resampled) of the same length.
 
 from __future__ import annotations
 
-import os
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,26 +30,7 @@ from numpy.typing import NDArray
 from selector import GapTable, fit_gap_table
 from selector.online import CusumDetector, OnlineGapTable
 
-__all__ = ["Pairs", "describe", "measured_costs", "model_pairs", "replay", "run_policy", "scene_env", "within"]
-
-
-@contextmanager
-def scene_env(scene: str | None) -> Iterator[None]:
-    """Draw the frames of this block with ``scene`` (``None``: the default scene)."""
-    from perception.scenes import ENV
-
-    if scene is None:
-        yield
-        return
-    before = os.environ.get(ENV)
-    os.environ[ENV] = scene
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop(ENV, None)
-        else:
-            os.environ[ENV] = before
+__all__ = ["Pairs", "describe", "measured_costs", "model_pairs", "replay", "run_policy", "within"]
 
 
 @dataclass(frozen=True)

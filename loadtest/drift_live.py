@@ -70,7 +70,7 @@ def _frames_of(split: str, conds: tuple[str, ...], n: int, seed: int, slow: Any,
 def render_stream(slow: Any, day: tuple[str, ...], new: str, n: int, *, seed: int = 0,
                   scenes: tuple[str, str] | None = None) -> LiveStream:
     """``n`` day frames then ``n`` frames of ``new`` from the test split (each part drawn with its scene)."""
-    from loadtest.drift import scene_env
+    from perception.scenes import scene_env
 
     parts = []
     for conds, scene in ((day, None if scenes is None else scenes[0]), ((new,), None if scenes is None else scenes[1])):
@@ -82,7 +82,7 @@ def render_stream(slow: Any, day: tuple[str, ...], new: str, n: int, *, seed: in
 def calibration_for(fast: Any, slow: Any, conds: tuple[str, ...], n: int, path: Path, *, seed: int = 0,
                     scene: str | None = None) -> Path:
     """A selector calibration fitted on calibration-split frames of ``conds`` only, written to ``path``."""
-    from loadtest.drift import scene_env
+    from perception.scenes import scene_env
     from perception.selector_calibration import calibrate_on_pairs, paired_outputs
 
     with scene_env(scene):

@@ -106,9 +106,10 @@ BEFORE = {"EDGECLOUD_EDGE_HTTP_STACK": "asyncio", "EDGECLOUD_EDGE_BATCH_MAX_SIZE
 def rss_mb(pid: int) -> float | None:
     """Resident set size of a process, from ``/proc`` (``None`` where there is none)."""
     try:
-        for line in open(f"/proc/{pid}/status"):
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
     except OSError:
         return None
     return None
@@ -136,13 +137,13 @@ def capacity_benchmark(frames: Sequence[Frame], *, configs: Mapping[str, Mapping
                        logs: Any, soak_requests: int = 0, threads: int = 2) -> dict[str, Any]:
     """Every configuration (a local cloud and edge started with its environment) under ``hey`` at each
     concurrency and policy; then the raw pipeline at the edge's batch sizes on the same machine."""
-    import tempfile
     from pathlib import Path
 
     from loadtest.foreign import hey_step
     from serving.local import local_deployment
 
-    body = Path(tempfile.mkdtemp(prefix="edgecloud-hey-")) / "frame.png"
+    Path(logs).mkdir(parents=True, exist_ok=True)
+    body = Path(logs) / "frame.png"  # the body every request sends, kept with the run's logs
     body.write_bytes(frames[0].data)
     results: dict[str, Any] = {"frame_bytes": len(frames[0].data), "requests_per_step": requests, "configs": {}}
     for name, env in configs.items():

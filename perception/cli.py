@@ -142,7 +142,8 @@ def evaluate_models(assets: Path, n: int, seed: int, threads: int) -> dict[str, 
 SIGN_MIN_D_M = 0.5
 
 
-def _folder_errors(d: np.ndarray, th: np.ndarray, d_true: np.ndarray, th_true: np.ndarray) -> dict[str, float]:
+def folder_errors(d: np.ndarray, th: np.ndarray, d_true: np.ndarray, th_true: np.ndarray) -> dict[str, float]:
+    """RMSE (m, deg), normalized MSE and the sign agreement of ``d`` (where ``|d_true| > SIGN_MIN_D_M``)."""
     from perception.runway import D_NORM, THETA_NORM
 
     big = np.abs(d_true) > SIGN_MIN_D_M
@@ -177,14 +178,15 @@ def evaluate_folder(folder: Path, assets: Path, threads: int, batch: int = 16) -
     out["scene"], out["d_sign_to_taxinet"] = scene, sign
     for name, rows in [*preds.items(), ("zero", [(0.0, 0.0)] * len(tf))]:
         y = np.asarray(rows, dtype=float)
-        out["models"][name] = {g: _folder_errors(y[m, 0], y[m, 1], tf.d[m], tf.theta[m]) for g, m in groups.items()}
+        out["models"][name] = {g: folder_errors(y[m, 0], y[m, 1], tf.d[m], tf.theta[m]) for g, m in groups.items()}
     s, f = out["models"]["slow"]["all"], out["models"]["fast"]["all"]
     out["fast_vs_slow_rmse"] = {"d": f["rmse_d_m"] / s["rmse_d_m"] - 1,
                                 "theta": f["rmse_theta_deg"] / s["rmse_theta_deg"] - 1}
     return out
 
 
-def _print_folder(res: dict[str, Any]) -> None:
+def print_folder(res: dict[str, Any]) -> None:
+    """The table of :func:`evaluate_folder`'s result (or one of that shape): per model and condition."""
     print(f"{res['folder']}: {res['n']} labelled frames; sign of d counted where |d| > {res['sign_min_d_m']} m")
     if res["d_sign_to_taxinet"] != 1.0:
         print(f"the models were trained on scene {res['scene']}, whose d is positive right of the centerline: "
@@ -205,7 +207,7 @@ def _print_folder(res: dict[str, Any]) -> None:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.folder:
         res = evaluate_folder(Path(args.folder), _assets(args.assets), args.threads)
-        _print_folder(res)
+        print_folder(res)
         _write_json(res, args.json)
         return 0
     res = evaluate_models(_assets(args.assets), args.n, args.seed, args.threads)

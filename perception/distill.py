@@ -25,7 +25,6 @@ calibration split; the selector's calibration uses another, disjoint range (see 
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -43,6 +42,7 @@ from numpy.typing import NDArray
 from perception.dataset import _CHUNK, render_resized
 from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 from perception.preprocess import Preprocessor
+from perception.train import progress_bar, warmup_cosine
 
 __all__ = ["DistillConfig", "distill", "distillation_set", "gap_loss_fn", "validate_fast_tier"]
 
@@ -90,15 +90,6 @@ class DistillConfig:
             raise ValueError("n_train must be at least one batch")
 
 
-def _bar(*, total: int, desc: str, unit: str, quiet: bool) -> Any:
-    from tqdm import tqdm
-
-    # a log file (not a terminal) gets a line every 30 s instead of a redrawn bar
-    tty = sys.stderr.isatty()
-    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=quiet, dynamic_ncols=tty,
-                mininterval=0.1 if tty else 30.0, ascii=not tty)
-
-
 def distillation_set(
     teacher: Callable[[NDArray[np.float32]], NDArray[np.float32]], teacher_pre: Preprocessor,
     student_pre: Preprocessor, split: str, start: int, n: int, *, seed: int = 0, workers: int = 2,
@@ -117,7 +108,7 @@ def distillation_set(
         bounds.append((k, step))
         k += step
     xs, ys, yt, cs = [], [], [], []
-    bar = _bar(total=n, desc=desc, unit="img", quiet=quiet)
+    bar = progress_bar(total=n, desc=desc, unit="img", quiet=quiet)
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         futures = [pool.submit(render_resized, split, b, m, seed, sizes) for b, m in bounds]
         for fut in futures:
@@ -156,12 +147,6 @@ def gap_loss_fn(kind: str, s: torch.Tensor, e: torch.Tensor, margin: float) -> t
     mask = dt > margin
     rank = F.softplus(-ds[mask]).mean() if bool(mask.any()) else s.sum() * 0
     return rank + 0.05 * F.mse_loss(s, t)
-
-
-def _schedule(step: int, total: int, warmup: int) -> float:
-    if step < warmup:
-        return (step + 1) / warmup
-    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
 
 
 def _outputs(model: FastTierNet, x: NDArray[np.uint8], pre: Preprocessor, batch: int = 256) -> NDArray[np.float32]:
@@ -230,7 +215,7 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         n = float_steps if phase == "float" else total - float_steps
         warm = cfg.warmup_steps if phase == "float" else 0
         opt = torch.optim.AdamW(m.parameters(), lr=lr, weight_decay=cfg.weight_decay)
-        return opt, torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _schedule(s, n, warm))
+        return opt, torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, n, warm))
 
     phase = "float"
     if resume:
@@ -262,7 +247,7 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
 
     x_train, y_train = train["x"], torch.from_numpy(train["y_slow"])
     stop_at = total if max_steps is None else min(total, step + max_steps)
-    bar = _bar(total=total, desc="fast tier", unit="step", quiet=quiet)
+    bar = progress_bar(total=total, desc="fast tier", unit="step", quiet=quiet)
     bar.update(step)
     t_train, start_step = time.perf_counter(), step
     qat_freeze_at = float_steps + (total - float_steps) // 2

@@ -26,7 +26,6 @@ The folder's ``d`` is TaxiNet's (positive left of the centerline); the models an
 from __future__ import annotations
 
 import json
-import math
 import re
 import shutil
 import sys
@@ -43,6 +42,7 @@ from torch import nn
 from perception.errors import DatasetError
 from perception.fast_tier import FastTierNet, convert_fast_tier, load_fast_tier, prepare_qat
 from perception.preprocess import Preprocessor
+from perception.train import progress_bar, warmup_cosine
 
 __all__ = ["FinetuneConfig", "finetune", "qat_from_int8", "split_groups"]
 
@@ -190,13 +190,12 @@ def _read_frames(folder: Path, pres: tuple[Preprocessor, Preprocessor], d_sign: 
     from perception.dataset import read_folder
     from perception.errors import PerceptionError
     from perception.preprocess import decode_image
-    from perception.train import _bar
 
     tf = read_folder(folder)
     if len(tf) < 10:
         raise DatasetError(f"{folder}/labels.csv lists {len(tf)} frames: fine-tuning needs at least 10")
     slow, fast = [], []
-    bar = _bar(total=len(tf), desc="read folder", unit="img", quiet=quiet)
+    bar = progress_bar(total=len(tf), desc="read folder", unit="img", quiet=quiet)
     for k in range(len(tf)):
         try:
             img = decode_image(tf.read_bytes(k))
@@ -217,11 +216,10 @@ def _replay(n: int, pres: tuple[Preprocessor, Preprocessor], seed: int, workers:
     from multiprocessing import get_context
 
     from perception.dataset import _CHUNK, render_resized
-    from perception.train import _bar
 
     sizes = ((pres[0].height, pres[0].width), (pres[1].height, pres[1].width))
     parts = []
-    bar = _bar(total=n, desc="render replay", unit="img", quiet=quiet)
+    bar = progress_bar(total=n, desc="render replay", unit="img", quiet=quiet)
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         futs = [pool.submit(render_resized, "train", k, min(_CHUNK, n - k), seed, sizes) for k in range(0, n, _CHUNK)]
         for f in futs:
@@ -248,19 +246,13 @@ def _jitter(x: NDArray[np.uint8], rng: np.random.Generator, amount: float) -> ND
     return np.clip((f - mean) * c + mean * b, 0, 255).astype(np.uint8)
 
 
-def _cosine(step: int, total: int, warmup: int) -> float:
-    if step < warmup:
-        return (step + 1) / warmup
-    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
-
-
 def _folder_figures(y: NDArray[Any], t: NDArray[Any], cond: NDArray[np.str_]) -> dict[str, dict[str, float]]:
     """RMSE (m, deg), normalized MSE and sign agreement, overall and per condition (normalized inputs)."""
-    from perception.cli import _folder_errors
+    from perception.cli import folder_errors
     from perception.runway import D_NORM, THETA_NORM
 
     groups = {"all": np.ones(len(t), dtype=bool)} | {c: cond == c for c in sorted(set(cond.tolist()))}
-    return {g: _folder_errors(y[m, 0] * D_NORM, y[m, 1] * THETA_NORM, t[m, 0] * D_NORM, t[m, 1] * THETA_NORM)
+    return {g: folder_errors(y[m, 0] * D_NORM, y[m, 1] * THETA_NORM, t[m, 0] * D_NORM, t[m, 1] * THETA_NORM)
             for g, m in groups.items()}
 
 
@@ -269,15 +261,14 @@ def _folder_figures(y: NDArray[Any], t: NDArray[Any], cond: NDArray[np.str_]) ->
 def _finetune_slow(cfg: FinetuneConfig, base_weights: Path, pre: Preprocessor, x: NDArray[np.uint8],
                    y: NDArray[np.float32], out: Path, quiet: bool) -> tuple[nn.Module, list[dict[str, Any]]]:
     from perception.models import load_slow
-    from perception.train import _bar
 
     model = load_slow(base_weights)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.slow_lr, weight_decay=cfg.weight_decay)
     steps = max(1, len(x) // cfg.batch_size)
     total = steps * cfg.epochs
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _cosine(s, total, max(1, min(50, total // 10))))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, total, max(1, min(50, total // 10))))
     history: list[dict[str, Any]] = []
-    bar = _bar(total=total, desc="fine-tune slow", unit="step", quiet=quiet)
+    bar = progress_bar(total=total, desc="fine-tune slow", unit="step", quiet=quiet)
     loss_fn = nn.MSELoss()
     for epoch in range(cfg.epochs):
         rng = np.random.default_rng([cfg.seed, 1, epoch])
@@ -312,7 +303,6 @@ def _finetune_fast(cfg: FinetuneConfig, base_weights: Path, fast_card: dict[str,
                    quiet: bool) -> list[dict[str, Any]]:
     from perception.distill import gap_loss_fn
     from perception.models import quantization_warnings_filtered
-    from perception.train import _bar
 
     tc = fast_card.get("training", {}).get("config", {})
     gap_loss, gap_weight = str(tc.get("gap_loss", "rank")), float(tc.get("gap_weight", 0.01))
@@ -323,10 +313,10 @@ def _finetune_fast(cfg: FinetuneConfig, base_weights: Path, fast_card: dict[str,
                             weight_decay=cfg.weight_decay)
     steps = max(1, len(x) // cfg.batch_size)
     total = steps * cfg.epochs
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _cosine(s, total, max(1, min(50, total // 10))))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, total, max(1, min(50, total // 10))))
     freeze_at = total // 2
     history: list[dict[str, Any]] = []
-    bar = _bar(total=total, desc="fine-tune fast", unit="step", quiet=quiet)
+    bar = progress_bar(total=total, desc="fine-tune fast", unit="step", quiet=quiet)
     step = 0
     target = torch.from_numpy(y_slow)
     for epoch in range(cfg.epochs):
@@ -428,8 +418,6 @@ def finetune(cfg: FinetuneConfig, *, n_test: int = 2000, workers: int = 2,
     times["fast"] = time.perf_counter() - t0
     for name in (SLOW_WEIGHTS_NAME, FAST_WEIGHTS_NAME):
         shutil.copyfile(work / name, assets / name)
-    if (base / "selector_calibration.json").is_file():  # Predictor.load reads the card only; kept for install
-        shutil.copyfile(base / "selector_calibration.json", assets / "selector_calibration.json")
 
     new = json.loads(json.dumps(card))
     new["models"]["slow"]["weights"] = SLOW_WEIGHTS_NAME

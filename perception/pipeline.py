@@ -97,9 +97,7 @@ def _slow_from(assets: Path, dest: Path) -> dict[str, Any]:
 def use_scene(out: Path, scene: str) -> Iterator[None]:
     """Draw every image of this process and its workers with ``scene`` while the block runs; refuse a run
     folder started with another."""
-    import os
-
-    from perception.scenes import ENV, SCENES
+    from perception.scenes import SCENES, scene_env
 
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; scenes: {', '.join(SCENES)}")
@@ -112,15 +110,8 @@ def use_scene(out: Path, scene: str) -> Iterator[None]:
                          "use another --out or the same --scene")
     out.mkdir(parents=True, exist_ok=True)
     marker.write_text(scene + "\n")
-    before = os.environ.get(ENV)
-    os.environ[ENV] = scene
-    try:
+    with scene_env(scene):
         yield
-    finally:
-        if before is None:
-            os.environ.pop(ENV, None)
-        else:
-            os.environ[ENV] = before
 
 
 def run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from: Path | None = None,
@@ -378,7 +369,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _finetune(cfg: FinetuneConfig, *, n_test: int, workers: int, quiet: bool) -> int:
-    from perception.cli import SIGN_MIN_D_M, _print_folder
+    from perception.cli import SIGN_MIN_D_M, print_folder
     from perception.finetune import finetune
     from perception.scenes import scene_of_card
 
@@ -389,7 +380,7 @@ def _finetune(cfg: FinetuneConfig, *, n_test: int, workers: int, quiet: bool) ->
     f, s = held["models"]["finetuned.fast"]["all"], held["models"]["finetuned.slow"]["all"]
     print(f"fine-tuned on {ft['frames']['train']} frames of {cfg.folder} (+{ft['replay_frames']} generated); "
           f"calibrated on {ft['frames']['calibration']}; evaluated on the {held['n']} held out below")
-    _print_folder({"folder": f"{cfg.folder} (evaluation part)", "n": held["n"], "sign_min_d_m": SIGN_MIN_D_M,
+    print_folder({"folder": f"{cfg.folder} (evaluation part)", "n": held["n"], "sign_min_d_m": SIGN_MIN_D_M,
                    "d_sign_to_taxinet": 1.0, "models": held["models"],
                    "fast_vs_slow_rmse": {"d": f["rmse_d_m"] / s["rmse_d_m"] - 1,
                                          "theta": f["rmse_theta_deg"] / s["rmse_theta_deg"] - 1}})

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from perception.errors import DatasetError
 from perception.runway import RunwayRenderer
 
-__all__ = ["ENV", "SCENES", "TAXINET_D_SIGN", "default_scene", "make_renderer", "scene_of_card"]
+__all__ = ["ENV", "SCENES", "TAXINET_D_SIGN", "default_scene", "make_renderer", "scene_env", "scene_of_card"]
 
 SCENES = ("taxinet-v1", "xplane")
 #: The factor that turns a scene's ``d`` into TaxiNet's (positive left of the centerline).
@@ -59,3 +61,21 @@ def make_renderer(scene: str | None = None) -> RunwayRenderer:
 
         return XPlaneRenderer()
     raise DatasetError(f"unknown scene {scene!r}; known: {', '.join(SCENES)}")
+
+
+@contextmanager
+def scene_env(scene: str | None) -> Iterator[None]:
+    """Draw every frame of this process (and of the workers it starts) with ``scene`` while the block runs
+    (``None``: leave the default as it is); the environment is restored after it."""
+    if scene is None:
+        yield
+        return
+    before = os.environ.get(ENV)
+    os.environ[ENV] = scene
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = before

@@ -26,7 +26,7 @@ from perception.dataset import iter_generate
 from perception.models import build_slow, predict_numpy
 from perception.preprocess import Preprocessor
 
-__all__ = ["TrainConfig", "train"]
+__all__ = ["TrainConfig", "progress_bar", "train", "warmup_cosine"]
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ def _render(split: str, n: int, seed: int, pre: Preprocessor, label: str, quiet:
 
     def build() -> dict[str, np.ndarray]:
         frames, targets = [], []
-        bar = _bar(total=n, desc=f"render {label}", unit="img", quiet=quiet)
+        bar = progress_bar(total=n, desc=f"render {label}", unit="img", quiet=quiet)
         for images, poses in iter_generate(split, n, seed=seed):
             frames.append(np.stack([pre.resize(im) for im in images]))
             targets.append(poses.targets)
@@ -79,7 +79,8 @@ def _render(split: str, n: int, seed: int, pre: Preprocessor, label: str, quiet:
     return data["x"], data["y"]
 
 
-def _bar(*, total: int, desc: str, unit: str, quiet: bool) -> Any:
+def progress_bar(*, total: int, desc: str, unit: str, quiet: bool) -> Any:
+    """The training stages' progress bar (tqdm on stderr)."""
     from tqdm import tqdm
 
     # a log file (not a terminal) gets a line every 30 s instead of a redrawn bar
@@ -88,7 +89,9 @@ def _bar(*, total: int, desc: str, unit: str, quiet: bool) -> Any:
                 mininterval=0.1 if tty else 30.0, ascii=not tty)
 
 
-def _schedule(step: int, total: int, warmup: int) -> float:
+def warmup_cosine(step: int, total: int, warmup: int) -> float:
+    """The learning-rate factor of every training stage: linear warm-up over ``warmup`` steps, then a cosine
+    decay to 0 at ``total``."""
     if step < warmup:
         return (step + 1) / warmup
     progress = (step - warmup) / max(1, total - warmup)
@@ -115,7 +118,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = cfg.n_train // cfg.batch_size
     total = steps_per_epoch * cfg.epochs
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _schedule(s, total, cfg.warmup_steps))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, total, cfg.warmup_steps))
     step, history = 0, []
     if resume:
         if not ckpt_path.is_file():
@@ -144,7 +147,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
     loss_fn = nn.MSELoss()
     start_step = step
     t_train = time.perf_counter()
-    bar = _bar(total=total, desc="train", unit="step", quiet=quiet)
+    bar = progress_bar(total=total, desc="train", unit="step", quiet=quiet)
     bar.update(step)
     stop_at = total if max_steps is None else min(total, step + max_steps)
     while step < stop_at:
