@@ -16,16 +16,16 @@ import logging
 import secrets
 import time
 from collections.abc import AsyncIterator
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.responses import Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-from pydantic import BaseModel
 
 from edge_client.cloud import CloudClient
-from edge_client.service import EdgeService, Overrides
+from edge_client.schema import EdgeResult, Overrides
+from edge_client.service import EdgeService
 from edge_client.settings import EdgeSettings
 from serving.body import IMAGE_BODY_OPENAPI, read_image
 from serving.errors import (
@@ -36,7 +36,7 @@ from serving.errors import (
     install_error_handlers,
 )
 
-__all__ = ["EdgeInferResponse", "create_app"]
+__all__ = ["create_app"]
 
 log = logging.getLogger(__name__)
 
@@ -49,44 +49,6 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
                     (422, "invalid_parameter", "bad image or override"),
                     (503, "not_ready", "model not loaded, or too many requests in flight (Retry-After)")]
 }
-
-
-class PredictionOut(BaseModel):
-    d_m: float
-    theta_deg: float
-    normalized: dict[str, float]
-
-
-class FastPredictionOut(PredictionOut):
-    scores: dict[str, float] | None = None
-
-
-class DecisionOut(BaseModel):
-    model: Literal["fast", "slow"]
-    loss_gap: float | None
-    threshold: float | None
-    c_slow: float | None
-    lam: float
-    policy: str
-    estimator: str | None
-    reason: str
-    score: str | None = None
-    score_value: float | None = None
-    target_share: float | None = None
-    score_threshold: float | None = None
-    table_version: int | None = None
-
-
-class EdgeInferResponse(BaseModel):
-    model: Literal["fast", "slow"]
-    prediction: PredictionOut
-    decision: DecisionOut
-    fast: FastPredictionOut
-    slow: dict[str, Any] | None
-    degraded: bool
-    degraded_reason: str | None
-    latency_ms: dict[str, float]
-    frame: dict[str, Any] | None = None
 
 
 class _Metrics:
@@ -119,7 +81,7 @@ class _Metrics:
         self.drift_alarm_time = Gauge("edgecloud_edge_selector_drift_alarm_timestamp_seconds",
                                       "when the drift alarm fired (0: not fired)", registry=r)
 
-    def record(self, service: EdgeService, result: Any, source: str) -> None:
+    def record(self, service: EdgeService, result: EdgeResult, source: str) -> None:
         self.requests.labels(source, "200").inc()
         self.answers.labels(result.model).inc()
         if result.decision.use_slow:
@@ -128,8 +90,8 @@ class _Metrics:
             self.fallbacks.labels((result.degraded_reason or "unknown").split(":")[0].removeprefix("cloud ")).inc()
         else:
             if result.model == "slow":
-                self.cloud_latency.observe(result.latency_ms["cloud_ms"] / 1e3)
-        self.latency.observe(result.latency_ms["total_ms"] / 1e3)
+                self.cloud_latency.observe(result.latency_ms.cloud_ms / 1e3)
+        self.latency.observe(result.latency_ms.total_ms / 1e3)
         self.c_slow.set(service.c_slow())
         st = service.stats
         self.slow_share.set(st.slow_ok / st.requests if st.requests else 0.0)
@@ -238,11 +200,11 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
             raise NotReady("model not loaded")
         return state["service"]
 
-    @app.post("/v1/infer", response_model=EdgeInferResponse, responses=_ERRORS, openapi_extra=IMAGE_BODY_OPENAPI)
+    @app.post("/v1/infer", response_model=EdgeResult, responses=_ERRORS, openapi_extra=IMAGE_BODY_OPENAPI)
     async def infer(
         request: Request,
         overrides: Annotated[Overrides, Query()],
-    ) -> dict[str, Any]:
+    ) -> EdgeResult:
         """Answer one frame (PNG/JPEG body or multipart upload) with the fast model and, if it pays, the cloud."""
         svc = service()
         # admission (max_in_flight) happened before the body was read: AdmissionGate
@@ -252,7 +214,7 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
             ctype = "image/png" if data[:4] == b"\x89PNG" else "image/jpeg"
         result = await svc.infer(data, ctype, overrides)
         metrics.record(svc, result, "http")
-        return result.to_dict()
+        return result
 
     @app.get("/healthz")
     async def healthz() -> dict[str, str]:

@@ -20,14 +20,23 @@ import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from edge_client.breaker import CircuitBreaker
 from edge_client.cloud import CloudClient, CloudError, CloudPrediction
 from edge_client.learning import Learner
+from edge_client.schema import (
+    DecisionRecord,
+    EdgeResult,
+    FastPrediction,
+    Latency,
+    Normalized,
+    Overrides,
+    Prediction,
+    SlowPrediction,
+)
 from edge_client.settings import EdgeSettings
 from perception.predictor import StageTimings
 from perception.preprocess import decode_image
@@ -35,7 +44,6 @@ from selector import (
     Calibration,
     CalibrationError,
     CostTracker,
-    Decision,
     Policy,
     RandomPolicy,
     RewardWeights,
@@ -45,57 +53,16 @@ from selector import (
 )
 from selector.cost import Congestion
 from selector.features import score_name
-from selector.policies import ServingEstimator, ServingPolicy
 from serving.batcher import DynamicBatcher
 from serving.errors import InvalidParameter
 
-__all__ = ["EdgeResult", "EdgeService", "Overrides", "check_calibration"]
+__all__ = ["EdgeService", "check_calibration"]
 
 log = logging.getLogger(__name__)
 
 
-class Overrides(BaseModel):
-    """Per-request choices, like a router's model string; ``None`` keeps the service default.
-
-    The one definition of what a request may override: the HTTP endpoint reads it from the query string (a
-    FastAPI query model), the Zenoh bridge from a frame's attachment (``model_validate``); both refuse the
-    same values with the same ``invalid_parameter`` error."""
-
-    model_config = ConfigDict(frozen=True, extra="ignore")
-
-    policy: ServingPolicy | None = Field(default=None, description="selector, fast, slow or random")
-    estimator: ServingEstimator | None = Field(default=None, description="empirical, dnn_bound or lr_bound")
-    lam: float | None = Field(default=None, gt=0, allow_inf_nan=False,
-                              description="lambda = beta / alpha, per second of c_slow")
-    target_share: float | None = Field(default=None, ge=0, le=1, description="instead of lambda: the share of frames "
-                                       "to offload (selector only)")
-
-
-@dataclass
-class EdgeResult:
-    model: str
-    prediction: dict[str, Any]
-    decision: Decision
-    fast: dict[str, Any]
-    slow: dict[str, Any] | None
-    degraded: bool
-    degraded_reason: str | None
-    latency_ms: dict[str, float]
-    frame: dict[str, Any] | None = None
-    table_version: int | None = None  # which version of the learned table decided, when one did
-
-    def to_dict(self) -> dict[str, Any]:
-        decision = self.decision.to_dict() | {"table_version": self.table_version}
-        return {"model": self.model, "prediction": self.prediction, "decision": decision,
-                "fast": self.fast, "slow": self.slow, "degraded": self.degraded,
-                "degraded_reason": self.degraded_reason, "latency_ms": self.latency_ms, "frame": self.frame}
-
-
-def _pred(d_m: float, theta_deg: float, d: float, th: float, scores: dict[str, float] | None = None) -> dict[str, Any]:
-    out: dict[str, Any] = {"d_m": d_m, "theta_deg": theta_deg, "normalized": {"d": d, "theta": th}}
-    if scores is not None:
-        out["scores"] = dict(scores)
-    return out
+def _normalized(v: Any) -> Normalized:
+    return Normalized(d=float(v[0]), theta=float(v[1]))
 
 
 def check_calibration(calibration: Calibration, fast: Any) -> None:
@@ -309,9 +276,10 @@ class EdgeService:
             decision = replace(decision, model="fast", reason=f"shed: {self.cloud_in_flight} cloud calls in flight "
                                f"(limit {s.cloud_max_in_flight}); answered by the fast model ({decision.reason})")
         t2 = time.perf_counter()
-        d_n, th_n = fp.normalized
-        fast = _pred(fp.d_m, fp.theta_deg, d_n, th_n, fp.scores)
-        slow, used, model = None, fast, "fast"
+        fast = FastPrediction(d_m=fp.d_m, theta_deg=fp.theta_deg, normalized=_normalized(fp.normalized),
+                              scores=dict(fp.scores) if fp.scores is not None else None)
+        slow: SlowPrediction | None = None
+        model: Literal["fast", "slow"] = "fast"
         degraded, reason = False, None
         cloud_ms = 0.0
         if decision.use_slow:
@@ -324,8 +292,9 @@ class EdgeService:
                 self.stats.fallback_reasons[exc.reason] = self.stats.fallback_reasons.get(exc.reason, 0) + 1
             else:
                 self.stats.slow_ok += 1
-                slow = _pred(cp.d_m, cp.theta_deg, *cp.normalized) | {"server_timings": cp.server_timings}
-                used, model = slow, "slow"
+                slow = SlowPrediction(d_m=cp.d_m, theta_deg=cp.theta_deg, normalized=_normalized(cp.normalized),
+                                      server_timings=cp.server_timings)
+                model = "slow"
                 cloud_ms = 1e3 * cp.round_trip_s
                 if self.learner is not None:
                     self.learner.observe(self.learner.feature(fp.vector, fp.scores or None),
@@ -336,12 +305,15 @@ class EdgeService:
         total = 1e3 * (t3 - t0)
         self.stats.requests += 1
         self.stats.latencies.append(total)
-        latency = {"fast_ms": 1e3 * (t1 - t0), "fast_inference_ms": fp.timings.inference_ms,
-                   "decision_ms": 1e3 * (t2 - t1), "cloud_ms": cloud_ms, "total_ms": total}
-        prediction = {k: v for k, v in used.items() if k not in ("server_timings", "scores")}
+        latency = Latency(fast_ms=1e3 * (t1 - t0), fast_inference_ms=fp.timings.inference_ms,
+                          decision_ms=1e3 * (t2 - t1), cloud_ms=cloud_ms, total_ms=total)
+        answer = slow if slow is not None else fast
         version = (self.learner.online.version
                    if self.learner is not None and decision.estimator == "online" else None)
-        return EdgeResult(model, prediction, decision, fast, slow, degraded, reason, latency, frame, version)
+        return EdgeResult(model=model, prediction=Prediction(d_m=answer.d_m, theta_deg=answer.theta_deg,
+                                                             normalized=answer.normalized),
+                          decision=DecisionRecord.of(decision, version), fast=fast, slow=slow, degraded=degraded,
+                          degraded_reason=reason, latency_ms=latency, frame=frame)
 
     def _explore(self, image: bytes, content_type: str, feature: float, fast_normalized: Any) -> None:
         """A shadow call in the background: the frame's answer stays the fast one."""

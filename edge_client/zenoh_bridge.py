@@ -19,7 +19,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from edge_client.service import EdgeService, Overrides
+from edge_client.schema import Overrides
+from edge_client.service import EdgeService
 from edge_client.settings import EdgeSettings
 from serving.errors import PayloadTooLarge, classify, error_body
 from serving.zenoh_util import (
@@ -137,7 +138,7 @@ class ZenohBridge:
                                           f"{self.settings.max_body_bytes} bytes")
                 overrides = _overrides(header)
                 result = await self.service.infer(payload, _content_type(payload), overrides, frame=frame)
-                body = result.to_dict()
+                body = result.model_dump(mode="json")
                 if self.metrics is not None:
                     self.metrics.record(self.service, result, "zenoh")
             except Exception as exc:  # answer every frame, as HTTP would (one mapping), and keep the worker alive

@@ -37,7 +37,7 @@ POLICIES = ("fast", "slow", "random", "selector:empirical", "selector:dnn_bound"
 def _policy_params(spec: str, lam: float) -> dict[str, str]:
     from pydantic import ValidationError
 
-    from edge_client.service import Overrides
+    from edge_client.schema import Overrides
     from selector import SERVING_ESTIMATORS, SERVING_POLICIES
 
     policy, _, estimator = spec.partition(":")

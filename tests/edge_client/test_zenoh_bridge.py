@@ -13,6 +13,7 @@ import pytest
 import zenoh
 
 from edge_client.cloud import CloudClient
+from edge_client.schema import EdgeResult
 from edge_client.service import EdgeService
 from edge_client.settings import EdgeSettings
 from edge_client.zenoh_bridge import ZenohBridge
@@ -97,6 +98,10 @@ async def test_frames_in_results_out_and_the_newest_frame_wins():
             await _wait(lambda: {r["body"]["frame"]["frame_id"] for r in results} >= {7})
             seven = next(r["body"] for r in results if r["body"]["frame"]["frame_id"] == 7)
             assert seven["model"] == "slow" and seven["decision"]["policy"] == "slow"
+            # the HTTP response model is the Zenoh answer's schema too
+            assert set(seven) == set(EdgeResult.model_fields)
+            answer = EdgeResult.model_validate(seven)
+            assert answer.slow is not None and answer.prediction.d_m == answer.slow.d_m
             for k, bad in ((8, {"lam": -1.0}), (9, {"policy": "always"}), (10, {"estimator": "psychic"})):
                 pub.put(png(), attachment=FrameHeader(k, time.time(), **bad).encode())
                 await _wait(lambda k=k: {r["body"]["frame"]["frame_id"] for r in results} >= {k})
