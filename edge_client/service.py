@@ -41,6 +41,7 @@ from edge_client.settings import EdgeSettings
 from perception.predictor import StageTimings
 from perception.preprocess import decode_image
 from selector import (
+    SERVING_ESTIMATORS,
     Calibration,
     CalibrationError,
     CostTracker,
@@ -140,6 +141,19 @@ class EdgeService:
             self._selectors[key] = make_policy("selector", estimator=est, name=f"selector:{estimator}",
                                                target_share=target_share)
         return self._selectors[key]
+
+    def estimators(self) -> dict[str, dict[str, Any]]:
+        """Which of the selector's estimators this calibration serves, and why not where it does not (for
+        instance ``dnn_bound`` when the calibrated epsilon is not below 1)."""
+        out: dict[str, dict[str, Any]] = {}
+        for name in SERVING_ESTIMATORS:
+            try:
+                self._selector(name, None)
+            except SelectorError as exc:
+                out[name] = {"available": False, "reason": str(exc)}
+            else:
+                out[name] = {"available": True, "reason": None}
+        return out
 
     def policy(self, name: str, estimator: str, target_share: float | None = None) -> Policy:
         """The policy for a request. An estimator or target share that this calibration cannot serve (for
@@ -355,4 +369,5 @@ class EdgeService:
             "latency_ms_p99": float(np.quantile(lat, 0.99)),
             "probes_ok": st.probes_ok, "probes_failed": st.probes_failed,
             "online": None if self.learner is None else self.learner.snapshot(),
+            "estimators": self.estimators(),
         }

@@ -93,7 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rate", type=_positive(float), default=20.0, help="open loop: requests per second")
     r.add_argument("--concurrency", type=_positive(int), default=1, help="closed loop: clients")
     r.add_argument("--duration", type=_positive(float), default=None, help="stop each run after this many seconds")
-    r.add_argument("--policies", default=",".join(POLICIES), help="comma-separated policies")
+    r.add_argument("--policies", default=None,
+                   help=f"comma-separated policies (default: {','.join(POLICIES)}, less any estimator that the "
+                        "edge's calibration cannot serve)")
     r.add_argument("--warmup", type=int, default=5, help="unrecorded requests before each run")
     r.add_argument("--lam", type=_positive(float), default=DEFAULT_LAM,
                    help="lambda = beta / alpha of the main runs (the edge's default)")
@@ -329,11 +331,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from loadtest.generator import Load
-    from loadtest.live import live_runs
+    from loadtest.live import live_runs, unservable
     from loadtest.report import analyze
     from selector import RewardWeights
 
-    policies = [s.strip() for s in args.policies.split(",") if s.strip()]
+    policies = [s.strip() for s in (args.policies or ",".join(POLICIES)).split(",") if s.strip()]
     main_params = {spec: _policy_params(spec, args.lam) for spec in policies}
     lams = [] if args.sweep.strip().lower() == "none" else [float(x) for x in args.sweep.split(",") if x.strip()]
     if any(not (x > 0 and math.isfinite(x)) for x in lams):
@@ -352,6 +354,11 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"in {time.perf_counter() - t0:.1f} s; load {load.describe()}", file=sys.stderr)
     args.out.mkdir(parents=True, exist_ok=True)
     with _target(args, args.out, zenoh=args.transport == "zenoh") as (edge, cloud, token):
+        for name, reason in unservable(edge, {**main_params, **sweep_params}).items():
+            if args.policies is not None or name in sweep_params:
+                raise ValueError(f"the edge cannot serve {name}: {reason}")
+            print(f"{name} left out: {reason}", file=sys.stderr)
+            del main_params[name]
         runs, y_slow, server_ms = live_runs(edge, cloud, token, frames.frames, load, {**main_params, **sweep_params},
                                             warmup=args.warmup, timeout=args.timeout, quiet=args.quiet,
                                             session=getattr(args, "session", None))

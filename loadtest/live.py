@@ -9,7 +9,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["live_runs", "progress"]
+__all__ = ["live_runs", "progress", "unservable"]
 
 
 def progress(total: int | None, desc: str, quiet: bool) -> Any:
@@ -50,3 +50,19 @@ def live_runs(edge: str, cloud: str, token: str, frames: Sequence[Any], load: An
         ok = sum(r.ok for r in out[name])
         print(f"{name}: {ok}/{len(out[name])} answered in {time.perf_counter() - t:.1f} s", file=sys.stderr)
     return out, y_slow, server_ms
+
+
+def unservable(edge: str, runs: dict[str, dict[str, str]], *, timeout: float = 10.0) -> dict[str, str]:
+    """The runs whose selector estimator the edge's calibration cannot serve (name -> the edge's reason), read
+    from its telemetry; empty for an edge that does not report its estimators."""
+    import httpx
+
+    r = httpx.get(f"{edge}/v1/telemetry", timeout=timeout)
+    r.raise_for_status()
+    served = r.json().get("estimators") or {}
+    out: dict[str, str] = {}
+    for name, params in runs.items():
+        est = served.get(params.get("estimator", "")) if params.get("policy") == "selector" else None
+        if est is not None and not est.get("available", True):
+            out[name] = str(est.get("reason"))
+    return out

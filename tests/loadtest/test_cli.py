@@ -37,23 +37,32 @@ def test_argparse_refuses_non_positive_numbers(argv, capsys):
 @pytest.mark.zenoh
 def test_a_short_run_against_local_services_writes_the_report(tmp_path, capsys):
     out = tmp_path / "lt"
-    rc = main(["run", "--frames", "6", "--sweep", "1e-3,1e-1", "--warmup", "1", "--out", str(out), "--quiet"])
+    rc = main(["run", "--frames", "6", "--sweep", "1e-3,100", "--warmup", "1", "--out", str(out), "--quiet"])
     printed = capsys.readouterr()
     assert rc == 0, printed.err
     rep = json.loads((out / "report.json").read_text())
     pol = rep["policies"]
-    assert set(pol) == {"fast", "slow", "random", "selector:empirical", "selector:dnn_bound", "oracle"}
+    from perception.models import ASSETS
+    from selector import Calibration
+
+    # Eq. offPolDNN needs epsilon < 1: an edge whose calibration cannot serve it is run without it, and says so
+    served = Calibration.load(ASSETS / "selector_calibration.json").epsilon < 1
+    assert ("selector:dnn_bound left out: Eq. offPolDNN needs 0 <= epsilon < 1" in printed.err) is not served
+    expected = {"fast", "slow", "random", "selector:empirical", "oracle"}
+    if served:
+        expected.add("selector:dnn_bound")
+    assert set(pol) == expected
     assert all(p["failed"] == 0 and p["answered"] == 6 for p in pol.values())
     assert pol["fast"]["slow_share"] == 0.0 and pol["slow"]["slow_share"] == 1.0
     assert pol["slow"]["mean_gap_to_slow"] < 1e-9  # the edge's slow answers are the reference pass's
     assert pol["slow"]["mean_loss"] < pol["fast"]["mean_loss"]  # fp32 beats int8 on average, even on 6 frames
     assert pol["oracle"]["mean_reward"] >= max(pol[k]["mean_reward"] for k in ("fast", "slow")) - 1e-12
     assert pol["slow"]["mean_cost"] > pol["fast"]["mean_cost"] > 0
-    assert [p["lam"] for p in rep["lambda_sweep"]["points"]] == [1e-3, 1e-1]
-    assert rep["lambda_sweep"]["points"][1]["slow_share"] == 0.0  # lambda 0.1: a cloud call is never worth it
+    assert [p["lam"] for p in rep["lambda_sweep"]["points"]] == [1e-3, 100.0]
+    assert rep["lambda_sweep"]["points"][1]["slow_share"] == 0.0  # lambda 100: a cloud call is never worth it
     with (out / "requests.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 6 * 7 and {r["run"] for r in rows} >= {"fast", "selector:empirical@lam=0.1"}
+    assert len(rows) == 6 * (len(pol) - 1 + 2) and {r["run"] for r in rows} >= {"fast", "selector:empirical@lam=100"}
     for name in ("cumulative_reward", "cost_vs_loss", "latency_cdf", "slow_share", "lambda_sweep"):
         assert (out / f"{name}.png").stat().st_size > 10_000
     assert "APGR selector" in printed.out and "vs best realizable baseline" in printed.out

@@ -42,8 +42,13 @@ def test_gap_analysis_prints_and_writes_every_score_in_both_accountings(tmp_path
     assert {"sq_norm", "abs_d", "abs_theta", "darkness"} <= scores
     # the shipped tier sees the mirror image already; the PTQ twin gets the mirror pass as a score
     assert ("gap_head" in scores) == (fast == "shipped") and ("mirror" in scores) == (fast == "ptq")
-    for acc in res["accountings"].values():
-        assert acc["ideal"]["headroom_recovered"] == 1.0 and 0.5 < acc["ideal"]["apgr"] <= 1.0
+    for name, acc in res["accountings"].items():
+        assert acc["ideal"]["headroom_recovered"] == 1.0 and acc["ideal"]["apgr"] > 0.5
+        # the gap to the slow output is never negative, so no order recovers more than Slow's whole gain; the
+        # gain against the truth is negative where the slow model is the worse one, and an order that calls
+        # the cloud only where it gains can recover more than Slow does
+        if name == "lemma1":
+            assert acc["ideal"]["apgr"] <= 1.0
         assert len(acc["quantiles"]) == len(res["quantile_levels"])
     assert set(res["per_condition"]) <= {"morning", "afternoon", "overcast", "night"}
     assert "Lemma 1" in printed and "Theorem 1" in printed and "Spearman" in printed and "headroom" in printed
