@@ -16,9 +16,10 @@ __all__ = ["DEFAULT_LAM", "EdgeSettings"]
 
 #: The edge's default lambda = beta / alpha (loss units per second of c_slow). The paper's beta (3e-4) makes
 #: every cloud call pay at the latencies measured here, so the selector would offload every frame; at this
-#: lambda it grades: with a c_slow of 25 to 50 ms (the cloud on this machine) the threshold (4e-4 to 7.5e-4)
-#: lies inside the range of the shipped table's expected gaps (1.4e-4 to 2.1e-3; see README, "The DNN scenario").
-DEFAULT_LAM = 0.015
+#: lambda it grades: with a c_slow of 25 to 50 ms (the cloud on this machine) the threshold (2.5e-3 to 5e-3)
+#: lies inside the range of the shipped table's expected gaps (7.2e-4 to 8.4e-2), between the day conditions'
+#: mean gap (2.5e-3 to 3.1e-3) and the night's (2.9e-2; README, "Can the edge tell one frame from another?").
+DEFAULT_LAM = 0.1
 
 PolicyName = ServingPolicy
 EstimatorName = ServingEstimator

@@ -100,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--lam", type=_positive(float), default=DEFAULT_LAM,
                    help="lambda = beta / alpha of the main runs (the edge's default)")
     r.add_argument("--alpha", type=_positive(float), default=1.0, help="weight on loss in Eq. 1")
-    r.add_argument("--sweep", default="5e-3,6e-3,7e-3,8e-3,1e-2,1.2e-2,1.5e-2,2e-2,3e-2,5e-2",
+    r.add_argument("--sweep", default="0.02,0.03,0.05,0.07,0.1,0.15,0.2,0.3,0.5,1",
                    help="lambdas of the selector sweep (comma-separated; 'none' to skip)")
     r.add_argument("--sweep-estimator", default="empirical", help="the estimator of the sweep's selector")
     r.add_argument("--out", type=Path, default=Path("runs/loadtest"), help="folder for the report")
@@ -179,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="calibration-split frames rendered for both tables (each keeps its conditions)")
     d.add_argument("--stream-frames", type=_positive(int), default=6000,
                    help="test-split frames rendered for the stream (day ones, then new ones)")
-    d.add_argument("--lam", type=_positive(float), default=0.015, help="lambda = beta / alpha")
+    d.add_argument("--lam", type=_positive(float), default=DEFAULT_LAM, help="lambda = beta / alpha")
     d.add_argument("--explore", type=float, default=0.02, help="shadow-call share of the frames kept local")
     d.add_argument("--half-life", type=_positive(float), default=2000.0, help="the online table's half-life")
     d.add_argument("--prior-weight", type=_positive(float), default=30.0, help="the shipped values' weight")
