@@ -43,8 +43,8 @@ class Normalized(BaseModel):
 
 
 class Prediction(BaseModel):
-    """A runway pose: cross-track error ``d_m`` (metres, positive right of the centreline) and heading error
-    ``theta_deg`` (degrees)."""
+    """A runway pose: cross-track error ``d_m`` (metres) and heading error ``theta_deg`` (degrees), in the sign
+    of the models' scene (the shipped ``xplane`` models: TaxiNet's, ``d`` positive left of the centerline)."""
 
     d_m: float
     theta_deg: float

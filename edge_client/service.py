@@ -20,7 +20,7 @@ import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -293,7 +293,6 @@ class EdgeService:
         fast = FastPrediction(d_m=fp.d_m, theta_deg=fp.theta_deg, normalized=_normalized(fp.normalized),
                               scores=dict(fp.scores) if fp.scores is not None else None)
         slow: SlowPrediction | None = None
-        model: Literal["fast", "slow"] = "fast"
         degraded, reason = False, None
         cloud_ms = 0.0
         if decision.use_slow:
@@ -308,7 +307,6 @@ class EdgeService:
                 self.stats.slow_ok += 1
                 slow = SlowPrediction(d_m=cp.d_m, theta_deg=cp.theta_deg, normalized=_normalized(cp.normalized),
                                       server_timings=cp.server_timings)
-                model = "slow"
                 cloud_ms = 1e3 * cp.round_trip_s
                 if self.learner is not None:
                     self.learner.observe(self.learner.feature(fp.vector, fp.scores or None),
@@ -321,11 +319,12 @@ class EdgeService:
         self.stats.latencies.append(total)
         latency = Latency(fast_ms=1e3 * (t1 - t0), fast_inference_ms=fp.timings.inference_ms,
                           decision_ms=1e3 * (t2 - t1), cloud_ms=cloud_ms, total_ms=total)
-        answer = slow if slow is not None else fast
+        answer = slow or fast
         version = (self.learner.online.version
                    if self.learner is not None and decision.estimator == "online" else None)
-        return EdgeResult(model=model, prediction=Prediction(d_m=answer.d_m, theta_deg=answer.theta_deg,
-                                                             normalized=answer.normalized),
+        return EdgeResult(model="fast" if slow is None else "slow",
+                          prediction=Prediction(d_m=answer.d_m, theta_deg=answer.theta_deg,
+                                                normalized=answer.normalized),
                           decision=DecisionRecord.of(decision, version), fast=fast, slow=slow, degraded=degraded,
                           degraded_reason=reason, latency_ms=latency, frame=frame)
 
