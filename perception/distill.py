@@ -15,8 +15,9 @@ same frames:
 Training runs in two phases: ``epochs`` in float, then ``qat_epochs`` quantization-aware (fake quantization
 in the trunk, observers and batch-norm statistics frozen for the last half), then the trunk is converted to
 int8. Every image is rendered once, resized for both models, and cached with the teacher's outputs in
-``OUT/data_*.npz``; each epoch's order is a permutation seeded by ``[seed, epoch]``; checkpoints make the run
-resumable at any step with the same result.
+``OUT/data_*.npz`` (chunk by chunk in ``OUT/data_*.parts/`` while it renders, so an interrupted render
+resumes); each epoch's order is a permutation seeded by ``[seed, epoch]``; checkpoints make the run resumable
+at any step with the same result.
 
 Images: the student trains on the train split, is monitored (never selected) on a validation range of the
 calibration split; the selector's calibration uses another, disjoint range (see :mod:`perception.pipeline`).
@@ -25,6 +26,7 @@ calibration split; the selector's calibration uses another, disjoint range (see 
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -93,12 +95,14 @@ class DistillConfig:
 def distillation_set(
     teacher: Callable[[NDArray[np.float32]], NDArray[np.float32]], teacher_pre: Preprocessor,
     student_pre: Preprocessor, split: str, start: int, n: int, *, seed: int = 0, workers: int = 2,
-    desc: str = "render", quiet: bool = False,
+    desc: str = "render", quiet: bool = False, parts: Path | None = None,
 ) -> dict[str, NDArray[Any]]:
     """Render images ``start .. start + n`` of ``split``; the student's inputs and the teacher's outputs.
 
     Returns ``x`` (``uint8``, the student's size), ``y_slow`` and ``y_true`` (normalized) and ``condition``.
-    Chunks are rendered by ``workers`` processes while this one runs the teacher.
+    Chunks are rendered by ``workers`` processes while this one runs the teacher. With ``parts`` (a folder),
+    every finished chunk is kept there, so an interrupted render resumes from the chunks it has; the caller
+    keys the folder to the set's parameters (:func:`_cached_set`).
     """
     sizes = ((teacher_pre.height, teacher_pre.width), (student_pre.height, student_pre.width))
     bounds = []
@@ -107,33 +111,63 @@ def distillation_set(
         step = min(_CHUNK - k % _CHUNK, start + n - k)  # chunk-aligned, so each render is one chunk
         bounds.append((k, step))
         k += step
-    xs, ys, yt, cs = [], [], [], []
+    keys = ("x", "y_slow", "y_true", "condition")
+    chunks: dict[int, dict[str, NDArray[Any]]] = {}
+    if parts is not None:
+        parts.mkdir(parents=True, exist_ok=True)
+        for b, m in bounds:
+            f = parts / f"{b:09d}_{m}.npz"
+            if f.is_file():
+                with np.load(f, allow_pickle=False) as z:
+                    chunks[b] = {k: z[k] for k in keys}
     bar = progress_bar(total=n, desc=desc, unit="img", quiet=quiet)
+    bar.update(sum(len(c["x"]) for c in chunks.values()))
+    todo = [(b, m) for b, m in bounds if b not in chunks]
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(render_resized, split, b, m, seed, sizes) for b, m in bounds]
-        for fut in futures:
+        futures = [(b, m, pool.submit(render_resized, split, b, m, seed, sizes)) for b, m in todo]
+        for b, m, fut in futures:
             (big, small), targets, conds = fut.result()
-            ys.append(teacher(teacher_pre.normalize(big)))
-            xs.append(small)
-            yt.append(targets)
-            cs.append(conds)
+            y_slow = teacher(teacher_pre.normalize(big)).astype(np.float32)
+            chunk: dict[str, NDArray[Any]] = {"x": small, "y_slow": y_slow, "y_true": targets.astype(np.float32),
+                                              "condition": conds}
+            if parts is not None:
+                tmp = parts / f"{b:09d}_{m}.tmp.npz"
+                np.savez(tmp, **chunk)  # type: ignore[arg-type]
+                tmp.replace(parts / f"{b:09d}_{m}.npz")
+            chunks[b] = chunk
             bar.update(len(small))
     bar.close()
-    return {"x": np.concatenate(xs), "y_slow": np.concatenate(ys).astype(np.float32),
-            "y_true": np.concatenate(yt).astype(np.float32), "condition": np.concatenate(cs)}
+    return {k: np.concatenate([chunks[b][k] for b, _ in bounds]) for k in keys}
 
 
 def _cached_set(path: Path, build: Callable[[], dict[str, NDArray[Any]]], meta: dict[str, Any]) -> dict[str, Any]:
+    """``build()``, kept in ``path`` with ``meta`` and reused while ``meta`` is the same.
+
+    ``build`` may keep partial work in :func:`_parts_dir` ``(path)``: the folder is emptied when its ``meta``
+    differs, and removed once the whole set is written.
+    """
     meta = json.loads(json.dumps(meta))  # tuples become lists, as they come back from the file
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
             if json.loads(str(z["meta"])) == meta:
                 return {k: z[k] for k in z.files if k != "meta"}
+    parts = _parts_dir(path)
+    stamp = parts / "meta.json"
+    if parts.is_dir() and (not stamp.is_file() or json.loads(stamp.read_text()) != meta):
+        shutil.rmtree(parts)
+    parts.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(json.dumps(meta))
     data = build()
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, meta=np.asarray(json.dumps(meta)), **data)  # type: ignore[arg-type]
     tmp.replace(path)
+    shutil.rmtree(parts, ignore_errors=True)
     return data
+
+
+def _parts_dir(path: Path) -> Path:
+    """Where the set cached in ``path`` keeps its finished chunks while it is being rendered."""
+    return path.with_suffix(".parts")
 
 
 def gap_loss_fn(kind: str, s: torch.Tensor, e: torch.Tensor, margin: float) -> torch.Tensor:
@@ -181,6 +215,7 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
             quiet: bool = False, max_steps: int | None = None) -> dict[str, Any] | None:
     """Train, quantize and save the fast tier; returns its record, or ``None`` when ``max_steps`` stopped it."""
     from perception.models import load_slow, predict_numpy, quantization_warnings_filtered
+    from perception.scenes import default_scene
 
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -193,13 +228,16 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         return predict_numpy(teacher_model, x, batch_size=64)
 
     t0 = time.perf_counter()
-    meta = {"teacher": str(teacher_path), "teacher_pre": teacher_pre.to_dict(), "pre": pre.to_dict(), "seed": cfg.seed}
+    meta = {"teacher": str(teacher_path), "teacher_pre": teacher_pre.to_dict(), "pre": pre.to_dict(), "seed": cfg.seed,
+            "scene": default_scene()}
     train = _cached_set(out / "data_train.npz", lambda: distillation_set(
         teacher, teacher_pre, pre, "train", cfg.train_start, cfg.n_train, seed=cfg.seed, workers=cfg.workers,
-        desc="render train", quiet=quiet), meta | {"split": "train", "start": cfg.train_start, "n": cfg.n_train})
+        desc="render train", quiet=quiet, parts=_parts_dir(out / "data_train.npz")),
+        meta | {"split": "train", "start": cfg.train_start, "n": cfg.n_train})
     val = _cached_set(out / "data_val.npz", lambda: distillation_set(
         teacher, teacher_pre, pre, "calibration", cfg.val_start, cfg.n_val, seed=cfg.seed, workers=cfg.workers,
-        desc="render val", quiet=quiet), meta | {"split": "calibration", "start": cfg.val_start, "n": cfg.n_val})
+        desc="render val", quiet=quiet, parts=_parts_dir(out / "data_val.npz")),
+        meta | {"split": "calibration", "start": cfg.val_start, "n": cfg.n_val})
     data_s = time.perf_counter() - t0
 
     init_seed = cfg.seed if cfg.init_seed is None else cfg.init_seed  # data stay those of ``seed``

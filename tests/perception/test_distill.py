@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from perception.distill import DistillConfig, distill, gap_loss_fn
+from perception.dataset import _CHUNK
+from perception.distill import DistillConfig, distill, distillation_set, gap_loss_fn
 from perception.fast_tier import FastTierNet, convert_fast_tier, load_fast_tier, prepare_qat
 from perception.models import build_slow
 from perception.pipeline import main as train_main
@@ -97,6 +98,30 @@ def test_distillation_resumes_to_the_same_weights(tmp_path):
         distill(_cfg(tmp_path, "split", lr=1e-4), teacher, pre, quiet=True, resume=True)
     with pytest.raises(ValueError, match="gap_loss"):
         _cfg(tmp_path, "x", gap_loss="mse")
+
+
+def test_an_interrupted_render_resumes_from_the_chunks_it_finished(tmp_path):
+    pre = Preprocessor(18, 32)
+    calls = []
+
+    def teacher(x):
+        calls.append(len(x))
+        if len(calls) == 2 and stop:
+            raise KeyboardInterrupt
+        return x.mean(axis=(2, 3))[:, :2]
+
+    kw = dict(split="train", start=_CHUNK - 3, n=6, workers=1, quiet=True)  # two chunks of three images
+    stop = True
+    with pytest.raises(KeyboardInterrupt):
+        distillation_set(teacher, pre, pre, **kw, parts=tmp_path / "parts")
+    assert len(list((tmp_path / "parts").glob("*.npz"))) == 1
+    stop, calls[:] = False, []
+    resumed = distillation_set(teacher, pre, pre, **kw, parts=tmp_path / "parts")
+    assert calls == [3]  # only the missing chunk was rendered
+    whole = distillation_set(teacher, pre, pre, **kw)
+    assert resumed.keys() == whole.keys() and len(whole["x"]) == 6
+    for k in whole:
+        np.testing.assert_array_equal(resumed[k], whole[k])
 
 
 def test_the_protocol_runs_end_to_end_and_records_where_every_image_went(tmp_path):
