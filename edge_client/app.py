@@ -115,16 +115,32 @@ class AdmissionGate:
     """Admits at most ``limit`` ``POST /v1/infer`` requests at once and refuses the others before anything of
     them is read: a pure ASGI layer in front of FastAPI, so that a refusal costs no routing, no body, no
     validation and no serialization (its answer is built once). The refusal is a 503 ``overloaded`` with
-    ``Retry-After: 1`` and ``Connection: close``: the unread body cannot be skipped on a kept-alive HTTP/1.1
-    connection, so the server closes it rather than read a body it would throw away."""
+    ``Retry-After: 1``.
 
-    def __init__(self, app: Any, *, state: dict[str, Any], limit: int, on_refusal: Any = None) -> None:
+    The refused request's body is still on its way. Closing the connection with it unread makes the kernel
+    answer with a reset, which can destroy the 503 before the client reads it (the client sees a connection
+    error, not a refusal). So a body of a declared length up to ``drain_limit`` is left to the server, whose
+    HTTP parser discards what follows a completed response (uvicorn's httptools and h11 protocols both do, in
+    their parser, without waking the app) and keeps the connection for the client's next request; a body
+    larger than that, or of unknown length, gets ``Connection: close``."""
+
+    def __init__(self, app: Any, *, state: dict[str, Any], limit: int, on_refusal: Any = None,
+                 drain_limit: int = 0) -> None:
         self.app, self.state, self.limit, self.on_refusal = app, state, limit, on_refusal
+        self.drain_limit = drain_limit
         body = json.dumps(error_body(503, "overloaded", f"{limit} requests already in flight; retry shortly")).encode()
-        self._start = {"type": "http.response.start", "status": 503,
-                       "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                   (b"retry-after", b"1"), (b"connection", b"close")]}
+        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                   (b"retry-after", b"1")]
+        self._start_keep = {"type": "http.response.start", "status": 503, "headers": headers}
+        self._start_close = {"type": "http.response.start", "status": 503,
+                             "headers": [*headers, (b"connection", b"close")]}
         self._body = {"type": "http.response.body", "body": body}
+
+    def _drains(self, scope: Any) -> bool:
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                return value.isdigit() and int(value) <= self.drain_limit
+        return False
 
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
         if scope["type"] != "http" or scope["path"] != "/v1/infer" or scope["method"] != "POST":
@@ -135,7 +151,7 @@ class AdmissionGate:
             st["rejected"] += 1
             if self.on_refusal is not None:
                 self.on_refusal()
-            await send(self._start)
+            await send(self._start_keep if self._drains(scope) else self._start_close)
             await send(self._body)
             return
         st["in_flight"] += 1
@@ -191,7 +207,8 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     app = FastAPI(title="edgecloud edge", version="0.1.0", lifespan=lifespan,
                   description="The fast tier and the selector: int8 ResNet-18, offloading when it pays.")
     install_error_handlers(app)
-    app.add_middleware(AdmissionGate, state=state, limit=settings.max_in_flight, on_refusal=metrics.rejected.inc)
+    app.add_middleware(AdmissionGate, state=state, limit=settings.max_in_flight, on_refusal=metrics.rejected.inc,
+                       drain_limit=settings.max_body_bytes)
     app.state.metrics = metrics
     app.state.state = state
 

@@ -246,7 +246,7 @@ async def test_past_max_in_flight_requests_get_a_503_with_retry_after_and_nothin
                     await asyncio.sleep(0.01)
                 r = await c.post("/v1/infer?policy=fast", content=png(), headers=PNG)
                 assert r.status_code == 503 and r.headers["retry-after"] == "1"
-                assert r.headers["connection"] == "close"  # its unread body is not drained
+                assert "connection" not in r.headers  # the server drops its unread body and keeps the link
                 assert r.json()["error"]["code"] == "overloaded"
             finally:
                 fast._lock.release()
@@ -319,16 +319,77 @@ async def test_the_admission_gate_refuses_without_reading_the_request():
     async def receive():
         raise AssertionError("the body was read")
 
-    sent: list[dict] = []
-
-    async def send(message):
-        sent.append(message)
-
     state = {"in_flight": 4, "rejected": 0}
-    gate = AdmissionGate(app, state=state, limit=4)
-    await gate({"type": "http", "path": "/v1/infer", "method": "POST"}, receive, send)
-    assert sent[0]["status"] == 503 and (b"connection", b"close") in sent[0]["headers"]
-    assert b'"overloaded"' in sent[1]["body"] and state == {"in_flight": 4, "rejected": 1}
+    gate = AdmissionGate(app, state=state, limit=4, drain_limit=1000)
+    closes = []
+    for headers in ([(b"content-length", b"1000")], [(b"content-length", b"1001")], [], [(b"content-length", b"x")]):
+        sent: list[dict] = []
+
+        async def send(message, sent=sent):
+            sent.append(message)
+
+        await gate({"type": "http", "path": "/v1/infer", "method": "POST", "headers": headers}, receive, send)
+        assert sent[0]["status"] == 503 and (b"retry-after", b"1") in sent[0]["headers"]
+        assert b'"overloaded"' in sent[1]["body"]
+        closes.append((b"connection", b"close") in sent[0]["headers"])
+    # a body the server can drop keeps the connection; a larger one, or one of unknown length, closes it
+    assert closes == [False, True, True, True] and state == {"in_flight": 4, "rejected": 4}
+
+
+async def _read_response(reader: asyncio.StreamReader) -> tuple[int, dict[str, str], bytes]:
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.decode().split("\r\n")
+    headers = dict(line.split(": ", 1) for line in lines[1:] if line)
+    headers = {k.lower(): v for k, v in headers.items()}
+    return int(lines[0].split()[1]), headers, await reader.readexactly(int(headers["content-length"]))
+
+
+@pytest.mark.parametrize("http", ["httptools", "h11"])
+async def test_refused_requests_bodies_are_dropped_by_the_server_and_the_connection_serves_the_next(http):
+    """On a real server: two refused requests with 200 kB bodies, pipelined on one connection, get their 503s
+    in order and the connection stays usable; a request declaring a body past the drain limit gets its 503 and
+    the close."""
+    import socket
+
+    import uvicorn
+
+    from edge_client.app import AdmissionGate
+
+    async def app(scope, receive, send):  # pragma: no cover - the gate refuses everything here
+        raise AssertionError("the app ran")
+
+    gate = AdmissionGate(app, state={"in_flight": 1, "rejected": 0}, limit=1, drain_limit=300_000)
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(gate, http=http, lifespan="off", log_level="warning"))
+    task = asyncio.create_task(server.serve(sockets=[sock]))
+    try:
+        while not server.started:
+            await asyncio.sleep(0.01)
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        body = bytes(200_000)
+
+        def request(n: int) -> bytes:
+            return (f"POST /v1/infer HTTP/1.1\r\nhost: x\r\ncontent-type: image/png\r\n"
+                    f"content-length: {n}\r\n\r\n").encode() + bytes(n)
+
+        writer.write(request(len(body)) + request(len(body)))
+        await writer.drain()
+        for _ in range(2):
+            status, headers, answer = await asyncio.wait_for(_read_response(reader), 10)
+            assert status == 503 and "connection" not in headers and b"overloaded" in answer
+        # past the drain limit: only the head is sent (the refusal's close would reset the link under an
+        # unread body, the connection error that made this design)
+        writer.write(request(400_000)[:-400_000])
+        await writer.drain()
+        status, headers, _ = await asyncio.wait_for(_read_response(reader), 10)
+        assert status == 503 and headers["connection"] == "close"
+        assert await asyncio.wait_for(reader.read(), 10) == b""  # and the server closed the link
+        writer.close()
+    finally:
+        server.should_exit = True
+        await task
 
 
 @pytest.mark.parametrize("max_size", [1, 8])
