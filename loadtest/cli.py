@@ -153,6 +153,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="lambda = beta / alpha (1e-3 puts the break-even c_slow, about 0.3 s, inside the sweep)")
     sw.add_argument("--out", type=Path, default=Path("runs/testbed"), help="folder for the results")
     sw.add_argument("--no-plots", action="store_true")
+    co = bs.add_parser("congestion", help="slow-call share, c_slow, refusals and reward against offered load, "
+                       "over an uplink narrower than the load", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    co.add_argument("--bandwidth", default="8mbit", help="uplink rate in tc syntax (8mbit: about 7 frames/s)")
+    co.add_argument("--rates", type=_positive(float), nargs="+", default=[2.0, 4.0, 8.0, 16.0, 32.0],
+                    help="offered requests per second, open loop, from light to heavy")
+    co.add_argument("--seconds", type=_positive(float), default=15.0, help="length of each rate's run per policy")
+    co.add_argument("--policies", default="fast,slow,selector:empirical", help="comma-separated policies")
+    co.add_argument("--lam", type=_positive(float), default=0.01,
+                    help="lambda = beta / alpha (0.01: about half the frames offloaded on the idle link)")
+    co.add_argument("--out", type=Path, default=Path("runs/congestion"), help="folder for the results")
+    co.add_argument("--no-plots", action="store_true")
     fa = bs.add_parser("faults", help="link cut, cloud killed, cloud flooded, during an open-loop load",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     fa.add_argument("--rate", type=_positive(float), default=8.0, help="offered requests per second")
@@ -530,6 +541,14 @@ def cmd_testbed(args: argparse.Namespace) -> int:
         if not {"fast", "slow"} <= set(policies):
             raise ValueError("keep fast and slow in --policies: each setting is compared with the best of them")
         frames = generated_stream(args.frames, seed=13)
+    elif args.action == "congestion":
+        parse_rate(args.bandwidth)
+        if args.rates != sorted(args.rates):
+            raise ValueError("--rates: give the offered rates from light to heavy")
+        policies = {spec: _policy_params(spec, args.lam) for spec in args.policies.split(",") if spec.strip()}
+        if "fast" not in policies or not any(k.startswith("selector") for k in policies):
+            raise ValueError("keep fast and a selector in --policies: the selector is compared with Fast")
+        frames = generated_stream(64, seed=19)
     else:
         if args.bandwidth:
             parse_rate(args.bandwidth)
@@ -551,6 +570,16 @@ def cmd_testbed(args: argparse.Namespace) -> int:
                 experiments.plot_sweep(res, args.out / "bandwidth_sweep.png")
             print(f"\nwrote {args.out}/sweep.json" + ("" if args.no_plots else " and bandwidth_sweep.png"))
             return 0
+        if args.action == "congestion":
+            res = experiments.congestion(tb, token, frames, args.rates, bandwidth=args.bandwidth, policies=policies,
+                                         lam=args.lam, seconds=args.seconds)
+            write_json(res, args.out / "congestion.json")
+            print(experiments.format_congestion(res))
+            if not args.no_plots:
+                experiments.plot_congestion(res, args.out / "congestion.png")
+            print(f"\nwrote {args.out}/congestion.json" + ("" if args.no_plots else " and congestion.png"))
+            ch = res["checks"]
+            return 0 if ch["refused"] == 0 and ch["failed"] == 0 else 1
         if args.bandwidth:
             tb.shape(args.bandwidth)
         res = experiments.faults(tb, token, frames, rate=args.rate, phase_s=args.phase, soak_s=args.soak,

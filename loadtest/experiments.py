@@ -1,10 +1,13 @@
-"""Experiments on the two-host testbed: the measured-cost loop against link bandwidth, and faults.
+"""Experiments on the two-host testbed: the measured-cost loop against link bandwidth and against offered
+load, and faults.
 
 ``bandwidth_sweep`` shapes the edge's uplink to each rate in turn (generous to tight) and runs the same
 held-out stream through the edge once per policy, so that each setting has its own Fast, Slow and Selector
-figures with the cost the link really imposed. ``faults`` runs a steady open-loop load through the edge and,
-during it, cuts the link, kills the cloud, and floods the cloud with other clients, recording what every
-request got and when the edge changed its mind.
+figures with the cost the link really imposed. ``congestion`` keeps one shaped uplink and raises the offered
+load past what that link can carry to the cloud: the selector's congestion-aware ``c_slow`` should rise with
+the calls in flight, its slow share fall, and no frame be refused. ``faults`` runs a steady open-loop load
+through the edge and, during it, cuts the link, kills the cloud, and floods the cloud with other clients,
+recording what every request got and when the edge changed its mind.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from loadtest.stream import FrameSet
 from loadtest.testbed import Testbed, parse_rate, rates_in_order
 from selector import RewardWeights
 
-__all__ = ["bandwidth_sweep", "faults"]
+__all__ = ["bandwidth_sweep", "congestion", "faults"]
 
 
 def bandwidth_sweep(tb: Testbed, token: str, frames: FrameSet, rates: Sequence[str], *,
@@ -112,6 +115,123 @@ def plot_sweep(res: dict[str, Any], path: str | Path) -> Path:
         a.legend(fontsize=7)
     a2.set_yscale("log")
     fig.suptitle(f"the measured-cost loop on a shaped link, lambda = {res['lam']:g}")
+    return save_figure(fig, path)
+
+
+# -- congestion -----------------------------------------------------------------------------------------------
+
+
+def congestion(tb: Testbed, token: str, frames: FrameSet, rates: Sequence[float], *, bandwidth: str,
+               policies: dict[str, dict[str, str]], lam: float, seconds: float, warmup: int = 5,
+               timeout: float = 30.0) -> dict[str, Any]:
+    """The uplink shaped to ``bandwidth``; per offered rate (open loop, Poisson, ``seconds`` long but at least
+    one pass over the frames, the same arrivals for every policy), each policy's figures, with its refusals,
+    failures and frames shed to the fast tier counted from what every request got."""
+    from loadtest.reference import slow_reference
+
+    weights = RewardWeights.from_lambda(lam)
+    url = f"{tb.edge_url}/v1/infer"
+    tb.shape(bandwidth)
+    y_slow, _ = asyncio.run(slow_reference(tb.cloud_url, token, frames.frames, timeout=timeout))
+    steps = []
+    for k, rate in enumerate(rates):
+        n = max(len(frames.frames), round(rate * seconds))  # every frame at least once (the report's oracle)
+        runs: dict[str, list[Record]] = {}
+        for name, params in policies.items():
+            asyncio.run(run_load(url, frames.frames, Load.closed(1, count=warmup), params=params, timeout=timeout))
+            runs[name] = asyncio.run(run_load(url, frames.frames, Load.open(rate, count=n, seed=100 + k), run=name,
+                                              params=params, timeout=timeout))
+        rep = analyze(runs, frames.truth, y_slow, weights)
+        row: dict[str, Any] = {"rate": rate, "requests": n, "policies": {}}
+        for name, recs in runs.items():
+            p = rep["policies"][name]
+            row["policies"][name] = {
+                **{f: p[f] for f in ("sent", "answered", "degraded", "slow_share", "mean_c_slow_ms", "mean_cost",
+                                     "mean_loss", "mean_reward", "latency_ms_p50", "latency_ms_p99")},
+                "refused": sum(r.status == 503 for r in recs), "failed": sum(r.status == 0 for r in recs),
+                "other_status": sum(r.status not in (0, 200, 503) for r in recs),
+                "shed": sum((r.reason or "").startswith("shed") for r in recs)}
+        steps.append(row)
+        print(f"{rate:>6g} req/s: " + ", ".join(
+            f"{name} {100 * v['slow_share']:.0f}% slow, c_slow {_ms(v['mean_c_slow_ms'])}, {v['refused']} refused"
+            for name, v in row["policies"].items()), file=sys.stderr)
+    tb.shape(None)
+    res = {"lam": lam, "weights": weights.to_dict(), "bandwidth": bandwidth, "bandwidth_bps": parse_rate(bandwidth),
+           "seconds": seconds, "frames": frames.describe(), "policies": {k: dict(v) for k, v in policies.items()},
+           "steps": steps}
+    return res | {"checks": congestion_checks(res)}
+
+
+def congestion_checks(res: dict[str, Any]) -> dict[str, Any]:
+    """What the run shows, per selector: its slow share against the rate (non-increasing, within one frame's
+    share of noise), its mean c_slow against the rate (rising), reward above Fast's at every rate; and, for
+    every policy, no request refused or lost."""
+    steps = res["steps"]
+    every = [v for s in steps for v in s["policies"].values()]
+    out: dict[str, Any] = {"refused": sum(v["refused"] for v in every),
+                           "failed": sum(v["failed"] + v["other_status"] for v in every), "selectors": {}}
+    for name in (k for k in steps[0]["policies"] if k.startswith("selector")):
+        share = [s["policies"][name]["slow_share"] for s in steps]
+        c = [s["policies"][name]["mean_c_slow_ms"] for s in steps]
+        noise = [1.0 / max(1, s["policies"][name]["answered"]) for s in steps]
+        above = [s["policies"][name]["mean_reward"] > s["policies"]["fast"]["mean_reward"]
+                 for s in steps if "fast" in s["policies"]]
+        out["selectors"][name] = {
+            "slow_share": share, "mean_c_slow_ms": c,
+            "share_falls": all(b <= a + 2 * e for a, b, e in zip(share, share[1:], noise[1:], strict=False))
+            and share[-1] < share[0],
+            "c_slow_rises": all(x is not None for x in c) and c[-1] > c[0],
+            "reward_above_fast_at_every_rate": bool(above) and all(above)}
+    return out
+
+
+def format_congestion(res: dict[str, Any]) -> str:
+    def f(x: Any, spec: str) -> str:
+        return "n/a" if x is None else format(x, spec)
+
+    lines = [f"uplink {res['bandwidth']} (tbf), lambda = {res['lam']:g}; {res['frames']['frames']} frames of "
+             f"{res['frames']['mean_bytes'] / 1e3:.0f} kB cycled, open loop, {res['seconds']:g} s per rate and policy",
+             f"{'req/s':>6} {'policy':<20} {'answered':>9} {'503':>4} {'failed':>6} {'slow share':>10} {'shed':>5} "
+             f"{'c_slow ms':>9} {'cost ms':>8} {'p99 ms':>7} {'mean loss':>10} {'reward/frame':>13}"]
+    for s in res["steps"]:
+        for k, v in s["policies"].items():
+            lines.append(f"{s['rate']:>6g} {k:<20} {v['answered']:>4}/{v['sent']:<4} {v['refused']:>4} "
+                         f"{v['failed'] + v['other_status']:>6} {100 * v['slow_share']:>9.1f}% {v['shed']:>5} "
+                         f"{_ms(v['mean_c_slow_ms']).replace(' ms', ''):>9} {1e3 * v['mean_cost']:>8.1f} "
+                         f"{f(v['latency_ms_p99'], '.0f'):>7} {v['mean_loss']:>10.6f} {v['mean_reward']:>13.4e}")
+    ch = res["checks"]
+    lines.append(f"refused (503) in all runs: {ch['refused']}; failed or other status: {ch['failed']}")
+    for k, c in ch["selectors"].items():
+        lines.append(f"{k}: slow share {' -> '.join(f'{100 * x:.0f}%' for x in c['slow_share'])} "
+                     f"({'falls' if c['share_falls'] else 'does NOT fall'} as the load rises); mean c_slow "
+                     f"{' -> '.join(f(x, '.0f') for x in c['mean_c_slow_ms'])} ms "
+                     f"({'rises' if c['c_slow_rises'] else 'does NOT rise'}); reward above Fast's at every rate: "
+                     f"{'yes' if c['reward_above_fast_at_every_rate'] else 'NO'}")
+    return "\n".join(lines)
+
+
+def plot_congestion(res: dict[str, Any], path: str | Path) -> Path:
+    from scenarios.plots import policy_colours, pyplot, save_figure
+
+    plt = pyplot()
+    steps = res["steps"]
+    x = [s["rate"] for s in steps]
+    names = list(steps[0]["policies"]) if steps else []
+    colours = policy_colours(names)
+    fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(15, 4.2), dpi=120)
+    for k in names:
+        a1.plot(x, [100 * s["policies"][k]["slow_share"] for s in steps], "o-", color=colours[k], label=k)
+        a2.plot(x, [s["policies"][k]["mean_c_slow_ms"] or math.nan for s in steps], "o-", color=colours[k], label=k)
+        a3.plot(x, [s["policies"][k]["mean_reward"] for s in steps], "o-", color=colours[k], label=k)
+    for a, label in ((a1, "slow-call share (%)"), (a2, "edge's c_slow at decision (ms)"), (a3, "reward per frame")):
+        a.set_xscale("log")
+        a.set_xticks(x, [f"{v:g}" for v in x], minor=False)
+        a.set_xticks([], minor=True)
+        a.set_xlabel("offered load (requests/s, open loop)")
+        a.set_ylabel(label)
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.suptitle(f"the selector as the load shedder: uplink {res['bandwidth']}, lambda = {res['lam']:g}")
     return save_figure(fig, path)
 
 
