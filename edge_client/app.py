@@ -9,6 +9,7 @@ all of them.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import io
 import json
@@ -60,6 +61,8 @@ class _Metrics:
         self.slow_calls = Counter("edgecloud_edge_slow_calls", "cloud calls the policy chose", registry=r)
         self.rejected = Counter("edgecloud_edge_rejected", "HTTP requests refused with 503: too many in flight",
                                 registry=r)
+        self.in_flight = Gauge("edgecloud_edge_http_in_flight", "HTTP frame requests admitted", registry=r)
+        self.waiting = Gauge("edgecloud_edge_http_waiting", "HTTP frame requests waiting for a slot", registry=r)
         self.fallbacks = Counter("edgecloud_edge_fallbacks", "cloud failures answered with the fast model",
                                  ["reason"], registry=r)
         self.c_slow = Gauge("edgecloud_edge_c_slow_seconds", "measured cost of the slow tier (inf: unreachable)",
@@ -112,10 +115,16 @@ def _sample_frame() -> tuple[bytes, str]:
 
 
 class AdmissionGate:
-    """Admits at most ``limit`` ``POST /v1/infer`` requests at once and refuses the others before anything of
-    them is read: a pure ASGI layer in front of FastAPI, so that a refusal costs no routing, no body, no
-    validation and no serialization (its answer is built once). The refusal is a 503 ``overloaded`` with
-    ``Retry-After: 1``.
+    """Admits at most ``limit`` ``POST /v1/infer`` requests at once: a pure ASGI layer in front of FastAPI, so
+    that a request it holds or refuses costs no routing, no body, no validation and no serialization.
+
+    A request past the limit waits, its body unread (it stays in the socket's buffers), for a slot: up to
+    ``wait_s`` seconds, first come first served, at most ``max_waiting`` requests at once. A slot that frees
+    goes straight to the oldest waiter. A request that finds the queue full, or that waited ``wait_s``, is
+    refused: a 503 ``overloaded`` with ``Retry-After: 1``, built once. Waiting instead of refusing at once is
+    what keeps the goodput up under overload: a client that retries at once (as load generators and naive
+    clients do) would otherwise turn each answer into dozens of refusals, each of which costs the server
+    receiving a whole body.
 
     The refused request's body is still on its way. Closing the connection with it unread makes the kernel
     answer with a reset, which can destroy the 503 before the client reads it (the client sees a connection
@@ -125,9 +134,11 @@ class AdmissionGate:
     larger than that, or of unknown length, gets ``Connection: close``."""
 
     def __init__(self, app: Any, *, state: dict[str, Any], limit: int, on_refusal: Any = None,
-                 drain_limit: int = 0) -> None:
+                 drain_limit: int = 0, wait_s: float = 0.0, max_waiting: int = 0) -> None:
         self.app, self.state, self.limit, self.on_refusal = app, state, limit, on_refusal
-        self.drain_limit = drain_limit
+        self.drain_limit, self.wait_s, self.max_waiting = drain_limit, wait_s, max_waiting
+        self._waiters: collections.deque[asyncio.Future[bool]] = collections.deque()
+        state.setdefault("waiting", 0)
         body = json.dumps(error_body(503, "overloaded", f"{limit} requests already in flight; retry shortly")).encode()
         headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
                    (b"retry-after", b"1")]
@@ -142,29 +153,65 @@ class AdmissionGate:
                 return value.isdigit() and int(value) <= self.drain_limit
         return False
 
+    async def _slot(self) -> bool:
+        """Wait for a slot; ``True`` once this request holds one (handed over by :meth:`_release`)."""
+        if self.wait_s <= 0 or len(self._waiters) >= self.max_waiting:
+            return False
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[bool] = loop.create_future()
+        self._waiters.append(fut)
+        self.state["waiting"] = len(self._waiters)
+        def expire() -> None:
+            if not fut.done():
+                fut.set_result(False)
+
+        timer = loop.call_later(self.wait_s, expire)
+        try:
+            return await fut
+        except asyncio.CancelledError:
+            if fut.done() and not fut.cancelled() and fut.result():
+                self._release()  # handed a slot, then cancelled before it could use it: pass it on
+            raise
+        finally:
+            timer.cancel()
+            with contextlib.suppress(ValueError):
+                self._waiters.remove(fut)  # timed out or cancelled (a handed-over one is gone already)
+            self.state["waiting"] = len(self._waiters)
+
+    def _release(self) -> None:
+        while self._waiters:
+            fut = self._waiters.popleft()
+            if not fut.done():
+                fut.set_result(True)  # the slot passes to the oldest waiter: in_flight stays
+                self.state["waiting"] = len(self._waiters)
+                return
+        self.state["waiting"] = 0
+        self.state["in_flight"] -= 1
+
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
         if scope["type"] != "http" or scope["path"] != "/v1/infer" or scope["method"] != "POST":
             await self.app(scope, receive, send)
             return
         st = self.state
-        if st["in_flight"] >= self.limit:
+        if st["in_flight"] < self.limit:
+            st["in_flight"] += 1
+        elif not await self._slot():  # a slot handed over is already counted in in_flight
             st["rejected"] += 1
             if self.on_refusal is not None:
                 self.on_refusal()
             await send(self._start_keep if self._drains(scope) else self._start_close)
             await send(self._body)
             return
-        st["in_flight"] += 1
         try:
             await self.app(scope, receive, send)
         finally:
-            st["in_flight"] -= 1
+            self._release()
 
 
 def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudClient | None = None,
                calibration: Any = None) -> FastAPI:
     metrics = _Metrics()
-    state: dict[str, Any] = {"ready": False, "in_flight": 0, "rejected": 0}
+    state: dict[str, Any] = {"ready": False, "in_flight": 0, "waiting": 0, "rejected": 0}
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -208,7 +255,8 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
                   description="The fast tier and the selector: int8 ResNet-18, offloading when it pays.")
     install_error_handlers(app)
     app.add_middleware(AdmissionGate, state=state, limit=settings.max_in_flight, on_refusal=metrics.rejected.inc,
-                       drain_limit=settings.max_body_bytes)
+                       drain_limit=settings.max_body_bytes, wait_s=settings.admission_wait_s,
+                       max_waiting=settings.max_waiting)
     app.state.metrics = metrics
     app.state.state = state
 
@@ -250,8 +298,9 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     async def telemetry() -> dict[str, Any]:
         """The edge's telemetry (the same JSON as on Zenoh)."""
         out = service().telemetry()
-        out["http"] = {"in_flight": state["in_flight"], "rejected": state["rejected"],
-                       "max_in_flight": settings.max_in_flight}
+        out["http"] = {"in_flight": state["in_flight"], "waiting": state["waiting"], "rejected": state["rejected"],
+                       "max_in_flight": settings.max_in_flight, "max_waiting": settings.max_waiting,
+                       "admission_wait_s": settings.admission_wait_s}
         if state.get("bridge") is not None:
             out["zenoh"] = state["bridge"].telemetry()
         return out
@@ -259,6 +308,8 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     @app.get("/metrics")
     async def prometheus() -> Response:
         """Prometheus metrics."""
+        metrics.in_flight.set(state["in_flight"])
+        metrics.waiting.set(state["waiting"])
         if state["ready"]:
             svc = state["service"]
             metrics.c_slow.set(svc.c_slow())

@@ -83,7 +83,10 @@ class EdgeSettings(ServiceSettings):
                                      "only the frames already waiting (no latency added at low load)")
     decode_workers: int = Field(2, ge=1, le=64, description="threads decoding and preprocessing frames, off the "
                                 "event loop")
-    max_in_flight: int = Field(32, ge=1, description="HTTP requests admitted at once; more get a 503 to retry")
+    max_in_flight: int = Field(32, ge=1, description="HTTP requests admitted at once; more wait for a slot, unread")
+    admission_wait_s: float = Field(1.0, ge=0, le=60, description="how long a request past max_in_flight waits for "
+                                    "a slot, its body unread, before its 503 (0: refused at once)")
+    max_waiting: int = Field(256, ge=0, description="requests waiting for a slot at once; more get a 503 at once")
 
     @field_validator("lam")
     @classmethod

@@ -97,10 +97,12 @@ def format_throughput(res: Mapping[str, Any]) -> str:
 
 
 #: The edge as it was configured before micro-batching and uvicorn's standard stack: the pure-Python
-#: asyncio loop and h11, one frame per forward pass, one decoding thread. (The admission gate in front of
-#: FastAPI and the congestion-aware c_slow are code, not settings: both configurations have them.)
+#: asyncio loop and h11, one frame per forward pass, one decoding thread, and a request past
+#: ``MAX_IN_FLIGHT`` refused at once rather than held for a slot. (The admission gate in front of FastAPI and
+#: the congestion-aware c_slow are code, not settings: both configurations have them.)
 BEFORE = {"EDGECLOUD_EDGE_HTTP_STACK": "asyncio", "EDGECLOUD_EDGE_BATCH_MAX_SIZE": "1",
-          "EDGECLOUD_EDGE_DECODE_WORKERS": "1", "EDGECLOUD_CLOUD_HTTP_STACK": "asyncio"}
+          "EDGECLOUD_EDGE_DECODE_WORKERS": "1", "EDGECLOUD_CLOUD_HTTP_STACK": "asyncio",
+          "EDGECLOUD_EDGE_ADMISSION_WAIT_S": "0"}
 
 
 def rss_mb(pid: int) -> float | None:
@@ -163,8 +165,10 @@ def capacity_benchmark(frames: Sequence[Frame], *, configs: Mapping[str, Mapping
                 before = rss_mb(dep.edge.pid)
                 s = hey_step(url, body, content_type="image/png", requests=soak_requests,
                              concurrency=max(concurrencies), params=policies[0])
-                soak = {"requests": soak_requests, "concurrency": max(concurrencies), "rss_mb_before": before,
-                        "rss_mb_after": rss_mb(dep.edge.pid), **{k: s[k] for k in ("answered", "refused", "failed")}}
+                soak = {"requests": soak_requests, "concurrency": max(concurrencies), "policy": dict(policies[0]),
+                        "rss_mb_before": before, "rss_mb_after": rss_mb(dep.edge.pid),
+                        **{k: s[k] for k in ("answered", "refused", "failed", "seconds", "goodput_rps",
+                                             "latency_ms_p50", "latency_ms_p99")}}
         results["configs"][name] = {"env": dict(env), "steps": rows, "soak": soak}
     results["raw_pipeline_per_s"] = raw_pipeline_rates(frames, threads=threads)
     return results
@@ -189,7 +193,9 @@ def format_capacity(res: Mapping[str, Any]) -> str:
         if s:
             lines.append(f"{name:<8} soak: {s['requests']} requests at {s['concurrency']} connections, RSS "
                          f"{f(s['rss_mb_before'], '.0f')} -> {f(s['rss_mb_after'], '.0f')} MB; answered "
-                         f"{s['answered']}, 503 {s['refused']}, failed {s['failed']}")
+                         f"{s['answered']}, 503 {s['refused']}, failed {s['failed']}; goodput "
+                         f"{f(s.get('goodput_rps'), '.1f')}/s over {f(s.get('seconds'), '.0f')} s, p50 / p99 "
+                         f"{f(s.get('latency_ms_p50'), '.0f')} / {f(s.get('latency_ms_p99'), '.0f')} ms")
     raw = res["raw_pipeline_per_s"]
     lines.append("raw pipeline in one process (decode + preprocess + int8): "
                  + ", ".join(f"batch {b}: {v:.0f} frames/s" for b, v in raw.items()))
@@ -203,4 +209,16 @@ def format_capacity(res: Mapping[str, Any]) -> str:
                          f"at {top['concurrency']} connections {top['goodput_rps']:.1f}/s = "
                          f"{100 * top['goodput_rps'] / max(cap['goodput_rps'], 1e-9):.0f}% of it; vs the raw "
                          f"pipeline at batch {b}: {100 * cap['goodput_rps'] / raw[b]:.0f}%")
+            soak = c.get("soak")
+            if soak and soak.get("goodput_rps") and soak["policy"].get("policy", "") == pol:
+                lines.append(f"{name} {pol}: soak at {soak['concurrency']} connections {soak['goodput_rps']:.1f}/s = "
+                             f"{100 * soak['goodput_rps'] / max(cap['goodput_rps'], 1e-9):.0f}% of capacity")
+    names = list(res["configs"])
+    if len(names) == 2:
+        old_c, new_c = (res["configs"][k]["steps"] for k in names)
+        for pol in sorted({r["policy"].get("policy", "") for r in new_c}):
+            a = max((r["goodput_rps"] for r in old_c if r["policy"].get("policy", "") == pol), default=0.0)
+            n = max((r["goodput_rps"] for r in new_c if r["policy"].get("policy", "") == pol), default=0.0)
+            if a > 0:
+                lines.append(f"{pol}: capacity {names[1]} / {names[0]} = {n / a:.2f}")
     return "\n".join(lines)

@@ -233,7 +233,7 @@ async def test_healthz_answers_while_inferences_run():
 async def test_past_max_in_flight_requests_get_a_503_with_retry_after_and_nothing_is_lost():
     cloud = cloud_app()
     async with running(cloud):
-        app = edge_app(httpx.ASGITransport(app=cloud), max_in_flight=2)
+        app = edge_app(httpx.ASGITransport(app=cloud), max_in_flight=2, admission_wait_s=0)
         async with running(app) as c:
             fast = app.state.state["service"].fast
             fast._lock.acquire()  # hold the forward pass: the first two requests stay in flight
@@ -253,7 +253,8 @@ async def test_past_max_in_flight_requests_get_a_503_with_retry_after_and_nothin
             assert [x.status_code for x in await asyncio.gather(*held)] == [200, 200]  # the admitted ones finish
             assert app.state.state["in_flight"] == 0
             tel = (await c.get("/v1/telemetry")).json()["http"]
-            assert tel == {"in_flight": 0, "rejected": 1, "max_in_flight": 2}
+            assert tel == {"in_flight": 0, "waiting": 0, "rejected": 1, "max_in_flight": 2, "max_waiting": 256,
+                           "admission_wait_s": 0}
             assert "edgecloud_edge_rejected_total 1.0" in (await c.get("/metrics")).text
             assert (await c.post("/v1/infer?policy=fast", content=png(), headers=PNG)).status_code == 200
 
@@ -320,7 +321,7 @@ async def test_the_admission_gate_refuses_without_reading_the_request():
         raise AssertionError("the body was read")
 
     state = {"in_flight": 4, "rejected": 0}
-    gate = AdmissionGate(app, state=state, limit=4, drain_limit=1000)
+    gate = AdmissionGate(app, state=state, limit=4, drain_limit=1000)  # no waiting: refused at once
     closes = []
     for headers in ([(b"content-length", b"1000")], [(b"content-length", b"1001")], [], [(b"content-length", b"x")]):
         sent: list[dict] = []
@@ -333,7 +334,83 @@ async def test_the_admission_gate_refuses_without_reading_the_request():
         assert b'"overloaded"' in sent[1]["body"]
         closes.append((b"connection", b"close") in sent[0]["headers"])
     # a body the server can drop keeps the connection; a larger one, or one of unknown length, closes it
-    assert closes == [False, True, True, True] and state == {"in_flight": 4, "rejected": 4}
+    assert closes == [False, True, True, True] and state == {"in_flight": 4, "waiting": 0, "rejected": 4}
+
+
+def _gate_harness(**kw):
+    """An admission gate in front of an app whose requests finish when told to, and a way to send requests."""
+    from edge_client.app import AdmissionGate
+
+    release: dict[int, asyncio.Event] = {}
+    order: list[int] = []
+
+    async def app(scope, receive, send):
+        k = scope["k"]
+        order.append(k)
+        await release.setdefault(k, asyncio.Event()).wait()
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b"ok"})
+
+    state = {"in_flight": 0, "rejected": 0}
+    gate = AdmissionGate(app, state=state, **kw)
+
+    async def request(k):
+        sent = []
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "path": "/v1/infer", "method": "POST", "k": k,
+                 "headers": [(b"content-length", b"10")]}
+        await gate(scope, None, send)
+        return sent[0]["status"]
+
+    def finish(k):
+        release.setdefault(k, asyncio.Event()).set()
+
+    return gate, state, order, request, finish
+
+
+async def _until(cond, timeout=5.0):
+    for _ in range(int(timeout / 0.005)):
+        if cond():
+            return
+        await asyncio.sleep(0.005)
+    raise AssertionError("condition not reached")
+
+
+async def test_requests_past_the_limit_wait_unread_for_a_slot_first_come_first_served():
+    gate, state, order, request, finish = _gate_harness(limit=2, wait_s=5.0, max_waiting=2, drain_limit=100)
+    tasks = {k: asyncio.create_task(request(k)) for k in (1, 2)}
+    await _until(lambda: order == [1, 2])
+    tasks |= {k: asyncio.create_task(request(k)) for k in (3, 4)}
+    await _until(lambda: state["waiting"] == 2)
+    assert await request(5) == 503  # the queue is full: refused at once
+    finish(2)
+    await _until(lambda: order == [1, 2, 3])  # the freed slot went to the oldest waiter
+    assert state == {**state, "in_flight": 2, "waiting": 1, "rejected": 1}
+    for k in (1, 3, 4):
+        finish(k)
+    assert [await tasks[k] for k in (1, 2, 3, 4)] == [200, 200, 200, 200]
+    assert order == [1, 2, 3, 4] and state["in_flight"] == 0 and state["waiting"] == 0
+
+
+async def test_a_request_that_waited_too_long_is_refused_and_a_cancelled_one_leaks_no_slot():
+    gate, state, order, request, finish = _gate_harness(limit=1, wait_s=0.05, max_waiting=8, drain_limit=100)
+    first = asyncio.create_task(request(1))
+    await _until(lambda: order == [1])
+    assert await request(2) == 503 and state["rejected"] == 1 and state["waiting"] == 0  # after 50 ms
+    gate.wait_s = 5.0
+    waiter = asyncio.create_task(request(3))
+    await _until(lambda: state["waiting"] == 1)
+    waiter.cancel()  # its client went away while it waited
+    with pytest.raises(asyncio.CancelledError):
+        await waiter
+    assert state["waiting"] == 0 and state["in_flight"] == 1
+    finish(1)
+    assert await first == 200 and state["in_flight"] == 0
+    finish(4)
+    assert await request(4) == 200 and state == {**state, "in_flight": 0, "waiting": 0}
 
 
 async def _read_response(reader: asyncio.StreamReader) -> tuple[int, dict[str, str], bytes]:

@@ -52,3 +52,24 @@ def test_hey_step_counts_what_a_server_answered(tmp_path):
         server.shutdown()
     assert ok["sent"] == 48 and ok["answered"] == 48 and ok["failed"] == 0 and ok["goodput_rps"] > 0
     assert refused["refused"] == 20 and refused["answered"] == 0
+
+
+def test_the_capacity_report_compares_the_configurations_and_the_soak_with_capacity():
+    from loadtest.throughput import format_capacity
+
+    def step(policy, c, goodput):
+        return {"policy": {"policy": policy}, "concurrency": c, "goodput_rps": goodput, "answered": 100,
+                "refused": 0, "other_status": {}, "failed": 0, "latency_ms_p50": 10.0, "latency_ms_p99": 20.0,
+                "refusal_ms_p50": None, "edge_rss_mb": 900.0}
+
+    soak = {"requests": 1000, "concurrency": 64, "policy": {"policy": "fast"}, "rss_mb_before": 900.0,
+            "rss_mb_after": 905.0, "answered": 990, "refused": 10, "failed": 0, "seconds": 10.0,
+            "goodput_rps": 180.0, "latency_ms_p50": 300.0, "latency_ms_p99": 500.0}
+    res = {"frame_bytes": 119_000, "requests_per_step": 100, "raw_pipeline_per_s": {"1": 150.0, "8": 170.0},
+           "configs": {"before": {"steps": [step("fast", 8, 90.0), step("fast", 64, 60.0)], "soak": None},
+                       "now": {"steps": [step("fast", 8, 200.0), step("fast", 64, 190.0)], "soak": soak}}}
+    text = format_capacity(res)
+    assert "now fast: capacity 200.0/s (at 8 connections); at 64 connections 190.0/s = 95% of it" in text
+    assert "now fast: soak at 64 connections 180.0/s = 90% of capacity" in text
+    assert "fast: capacity now / before = 2.22" in text
+    assert "RSS 900 -> 905 MB; answered 990, 503 10, failed 0; goodput 180.0/s over 10 s" in text
