@@ -199,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--repeats", type=_positive(int), default=20, help="stationary streams for the false alarms")
     d.add_argument("--drift-threshold", type=_positive(float), default=10.0, help="the CUSUM threshold h")
     d.add_argument("--seed", type=int, default=0, help="seed of the frames and of the exploration coin")
+    d.add_argument("--costs-ms", default=None, metavar="C_FAST,C_SLOW",
+                   help="the replay's costs of the two tiers in ms (default: their batch-1 median latencies, "
+                        "measured here first, which a busy machine inflates)")
     d.add_argument("--out", type=Path, default=Path("runs/drift"), help="folder for the JSON")
     d.add_argument("--live", action="store_true",
                    help="run the three selectors as live edges (each with its cloud, started here) on the same "
@@ -222,6 +225,16 @@ def cmd_drift(args: argparse.Namespace) -> int:
     day = tuple(c.strip() for c in args.day.split(",") if c.strip())
     if args.new in day:
         raise ValueError(f"--new {args.new} is one of the day conditions {day}")
+    costs = None
+    if args.costs_ms is not None:
+        try:
+            costs = tuple(float(x) / 1e3 for x in args.costs_ms.split(","))
+        except ValueError:
+            costs = ()
+        if len(costs) != 2 or not all(math.isfinite(c) and c > 0 for c in costs):
+            raise ValueError(f"--costs-ms: two positive numbers, C_FAST,C_SLOW, got {args.costs_ms!r}")
+        if args.live:
+            raise ValueError("--costs-ms is for the offline replay: live edges measure their own costs")
     from perception.scenes import default_scene, scene_env
 
     fast, slow = Predictor.load("fast"), Predictor.load("slow")
@@ -229,7 +242,7 @@ def cmd_drift(args: argparse.Namespace) -> int:
     new_scene = args.new_scene or shipped
     if args.live:
         return _drift_live(args, fast, slow, day, (shipped, new_scene))
-    c_fast, c_slow = measured_costs(fast, slow)
+    c_fast, c_slow = costs if costs is not None else measured_costs(fast, slow)
     cal, stream = {}, {}
     for name, conds, scene in (("day", day, shipped), ("new", (args.new,), new_scene)):
         with scene_env(scene):
@@ -241,6 +254,7 @@ def cmd_drift(args: argparse.Namespace) -> int:
                  prior_weight=args.prior_weight, refit_every=args.refit_every, window=args.window,
                  repeats=args.repeats, h=args.drift_threshold, seed=args.seed)
     res["day_conditions"], res["new_condition"] = list(day), args.new
+    res["costs_source"] = "--costs-ms" if costs is not None else "measured here (batch-1 median latency)"
     res["scenes"] = {"day": shipped, "new": new_scene}
     print(describe(res))
     args.out.mkdir(parents=True, exist_ok=True)

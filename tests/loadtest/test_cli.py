@@ -19,6 +19,10 @@ from loadtest.cli import main
     (["run", "--edge", "http://127.0.0.1:9"], "give --cloud and --token"),
     (["run", "--source", "/nonexistent/folder", "--sweep", "none"], "neither 'test', 'trajectory' nor a folder"),
     (["run", "--warmup", "-1"], "--warmup must be >= 0"),
+    (["drift", "--costs-ms", "3"], "two positive numbers"),
+    (["drift", "--costs-ms", "3,x"], "two positive numbers"),
+    (["drift", "--costs-ms", "3,-40"], "two positive numbers"),
+    (["drift", "--costs-ms", "3,40", "--live"], "live edges measure their own costs"),
 ])
 def test_bad_arguments_exit_2_with_a_message(argv, message, capsys, monkeypatch):
     monkeypatch.delenv("EDGECLOUD_CLOUD_TOKEN", raising=False)
