@@ -100,7 +100,16 @@ def test_distillation_resumes_to_the_same_weights(tmp_path):
         _cfg(tmp_path, "x", gap_loss="mse")
 
 
-def test_an_interrupted_render_resumes_from_the_chunks_it_finished(tmp_path):
+def _chunk(split, start, n, seed, sizes):
+    """A stand-in for ``render_resized``: the same chunk for the same arguments, at once (the test is about
+    which chunks get rendered and kept, not about the renderer)."""
+    rng = np.random.default_rng([seed, start])
+    images = [rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8) for h, w in sizes]
+    return images, rng.normal(size=(n, 2)).astype(np.float32), np.array(["night"] * n)
+
+
+def test_an_interrupted_render_resumes_from_the_chunks_it_finished(tmp_path, monkeypatch):
+    monkeypatch.setattr("perception.distill.render_resized", _chunk)  # pickled by name for the worker
     pre = Preprocessor(18, 32)
     calls = []
 
