@@ -15,7 +15,11 @@ the cloud is unreachable (``c_slow`` infinite), and at most ``explore_max_in_fli
 
 **Drift alarm.** Each sample's realized gap is compared with the *shipped* table's estimate (a CUSUM on the
 log-ratio residual, :class:`~selector.online.CusumDetector`): the alarm says the calibration the edge
-shipped with no longer predicts its traffic, with the time it fired.
+shipped with no longer predicts its traffic, with the time it fired. On the alarm (``drift_reanchor``) the
+learned table drops the evidence from before the change and no row falls back below the mean gap of the
+samples since (:meth:`~selector.online.OnlineGapTable.reanchor`): the rows that the shipped table kept
+local are offloaded until their own samples show them cheap, instead of waiting for exploration's few.
+The alarm stays raised (and the anchor in place) until the admin reset.
 """
 
 from __future__ import annotations
@@ -88,7 +92,15 @@ class Learner:
         self.online.update(feature, gap, weight)
         self.samples += 1
         if self.detector.observe(gap, float(self.static.lookup(feature))):
-            log.warning("drift alarm: the shipped calibration no longer predicts the gaps (%s)", self.detector.alarm)
+            alarm = self.detector.alarm
+            assert alarm is not None
+            log.warning("drift alarm: the shipped calibration no longer predicts the gaps (%s)", alarm)
+            if self.settings.drift_reanchor:
+                a = self.online.reanchor(int(alarm["since_onset"]), weight=self.settings.drift_anchor_weight)
+                self.online.refit()  # O(rows), once per alarm: the next frame already decides on it
+                self._refitted_updates = self.online.updates
+                log.warning("the learned table re-anchored on the %d samples since the change (mean gap %.3g): "
+                            "version %d", a["kept"], a["level"], self.online.version)
 
     def should_explore(self, c_slow: float) -> bool:
         """Toss the exploration coin for a frame the policy keeps local."""
@@ -139,6 +151,7 @@ class Learner:
                 "explored": self.explored, "explore_failed": self.explore_failed,
                 "explore_share": self.explore_share, "refitted_at": self.online.refitted_at,
                 "state_file": None if self.path is None else str(self.path), "drift": self.detector.to_dict(),
+                "anchored": self.online.anchored,
                 "table": {"feature": t.feature, "cuts": list(t.cuts), "values": list(t.values),
                           "evidence": self.online.evidence().tolist(), "shipped_values": list(self.static.values)},
                 "ts": time.time()}

@@ -73,6 +73,9 @@ class EdgeSettings(ServiceSettings):
     explore_max_in_flight: int = Field(2, ge=1, description="shadow calls at once")
     drift_threshold: float = Field(10.0, gt=0, description="the CUSUM alarm threshold h (standard deviations)")
     drift_warmup: int = Field(200, ge=2, description="samples that set the residuals' reference")
+    drift_reanchor: bool = Field(True, description="on the drift alarm, drop the evidence from before the change "
+                                 "and let no row of the learned table fall back below the gaps seen since")
+    drift_anchor_weight: float = Field(5.0, gt=0, description="after the alarm: the fallback's worth in samples")
     state_dir: Path | None = Field(None, description="where the learned table is kept across restarts")
     admin_token: SecretStr | None = Field(None, description="bearer token of the admin endpoints (reset the "
                                           "learned table); without one they are refused")

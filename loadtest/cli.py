@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import contextlib
 import csv
+import functools
 import math
 import sys
 import time
@@ -195,6 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--half-life", type=_positive(float), default=2000.0, help="the online table's half-life")
     d.add_argument("--prior-weight", type=_positive(float), default=30.0, help="the shipped values' weight")
     d.add_argument("--refit-every", type=_positive(int), default=20, help="frames between refits")
+    d.add_argument("--anchor-weight", type=_positive(float), default=5.0,
+                   help="on the drift alarm the online table re-anchors: evidence from before the change is "
+                        "dropped and each row falls back on at least the gaps seen since, worth this many samples")
+    d.add_argument("--no-reanchor", action="store_true", help="keep learning across the alarm as before it")
     d.add_argument("--window", type=_positive(int), default=100, help="frames per reported window")
     d.add_argument("--repeats", type=_positive(int), default=20, help="stationary streams for the false alarms")
     d.add_argument("--drift-threshold", type=_positive(float), default=10.0, help="the CUSUM threshold h")
@@ -216,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_drift(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from loadtest.drift import describe, measured_costs, model_pairs, replay
+    from loadtest.drift import Pairs, cached_pairs, describe, measured_costs, model_pairs, replay
     from perception.predictor import Predictor
     from scenarios.report import write_json
 
@@ -243,16 +248,22 @@ def cmd_drift(args: argparse.Namespace) -> int:
     if args.live:
         return _drift_live(args, fast, slow, day, (shipped, new_scene))
     c_fast, c_slow = costs if costs is not None else measured_costs(fast, slow)
-    cal, stream = {}, {}
+    cal: dict[str, Pairs] = {}
+    stream: dict[str, Pairs] = {}
     for name, conds, scene in (("day", day, shipped), ("new", (args.new,), new_scene)):
+        key = {"conditions": list(conds), "scene": scene, "seed": args.seed, "fast": fast.identity,
+               "slow": slow.identity}
         with scene_env(scene):
-            cal[name] = model_pairs(fast, slow, "calibration", 0, args.cal_frames, conds, seed=args.seed)
-            stream[name] = model_pairs(fast, slow, "test", 0, args.stream_frames, conds, seed=args.seed)
+            for dest, split, frames in ((cal, "calibration", args.cal_frames), (stream, "test", args.stream_frames)):
+                dest[name] = cached_pairs(args.out / f"pairs_{name}_{split}.npz", key | {"frames": frames},
+                                         functools.partial(model_pairs, fast, slow, split, 0, frames, conds,
+                                                           seed=args.seed))
     n = min(len(stream["day"]), len(stream["new"]))
     res = replay(cal["day"], cal["new"], stream["day"].take(np.arange(n)), stream["new"].take(np.arange(n)),
                  lam=args.lam, c_fast=c_fast, c_slow=c_slow, explore=args.explore, half_life=args.half_life,
                  prior_weight=args.prior_weight, refit_every=args.refit_every, window=args.window,
-                 repeats=args.repeats, h=args.drift_threshold, seed=args.seed)
+                 repeats=args.repeats, h=args.drift_threshold, seed=args.seed,
+                 anchor_weight=None if args.no_reanchor else args.anchor_weight)
     res["day_conditions"], res["new_condition"] = list(day), args.new
     res["costs_source"] = "--costs-ms" if costs is not None else "measured here (batch-1 median latency)"
     res["scenes"] = {"day": shipped, "new": new_scene}

@@ -7,7 +7,9 @@ another (night). Three selectors answer the same stream, frame by frame, with th
 * **online**: the day table learned on the job (:class:`selector.online.OnlineGapTable`, as the edge's
   ``ONLINE_LEARNING`` does): each offloaded frame's realized gap is a sample of weight 1, each shadow call
   (a share ``explore`` of the frames kept local, charged its cloud cost) one of weight ``1 / explore``, and
-  the table is refitted every ``refit_every`` frames;
+  the table is refitted every ``refit_every`` frames; when the drift alarm fires, the table re-anchors
+  (the evidence from before the change is dropped and no row falls back below what the samples since the
+  change showed, :meth:`selector.online.OnlineGapTable.reanchor`), unless ``anchor_weight`` is ``None``;
 * **fresh**: a table fitted on calibration frames of the new condition (what recalibrating offline gives).
 
 The replay uses the models' outputs on rendered frames (``y_fast``, the gap score, ``y_slow``), so that every
@@ -21,7 +23,11 @@ streams (day frames only, resampled) of the same length.
 
 from __future__ import annotations
 
+import json
+import os
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,7 +36,7 @@ from numpy.typing import NDArray
 from selector import GapTable, fit_gap_table
 from selector.online import CusumDetector, OnlineGapTable
 
-__all__ = ["Pairs", "describe", "measured_costs", "model_pairs", "replay", "run_policy", "within"]
+__all__ = ["Pairs", "cached_pairs", "describe", "measured_costs", "model_pairs", "replay", "run_policy", "within"]
 
 
 @dataclass(frozen=True)
@@ -68,9 +74,12 @@ def residual_reference(table: GapTable, p: Pairs, floor: float = 1e-6) -> NDArra
 
 def run_policy(table: GapTable, stream: Pairs, *, threshold: float, online: bool = False, explore: float = 0.0,
                half_life: float = 2000.0, prior_weight: float = 30.0, refit_every: int = 20,
-               seed: int = 0, detector: CusumDetector | None = None) -> dict[str, Any]:
+               seed: int = 0, detector: CusumDetector | None = None,
+               anchor_weight: float | None = 5.0) -> dict[str, Any]:
     """One selector on the stream: per frame, the action (offload or not), the shadow calls, the Lemma 1
-    loss of the answer, and (with ``detector``) the index of the first alarm."""
+    loss of the answer, and (with ``detector``) the index of the first alarm. With ``anchor_weight`` the
+    online table re-anchors on the alarm (:meth:`~selector.online.OnlineGapTable.reanchor`), as the edge
+    does; ``None`` keeps learning as before the alarm."""
     n = len(stream)
     learner = OnlineGapTable(table, half_life=half_life, prior_weight=prior_weight) if online else None
     rng = np.random.default_rng(seed)
@@ -87,10 +96,14 @@ def run_policy(table: GapTable, stream: Pairs, *, threshold: float, online: bool
         seen, weight = act[t], 1.0
         if not act[t] and online and explore > 0 and rng.random() < explore:
             shadow[t], seen, weight = True, True, 1.0 / explore
-        if seen and detector is not None and detector.observe(g, float(static_values[k])) and alarm_at is None:
-            alarm_at = t
         if seen and learner is not None:
             learner.update(s, g, weight)
+        if seen and detector is not None and detector.observe(g, float(static_values[k])) and alarm_at is None:
+            alarm_at = t
+            if learner is not None and anchor_weight is not None:
+                assert detector.alarm is not None
+                learner.reanchor(int(detector.alarm["since_onset"]), weight=anchor_weight)
+                current = np.asarray(learner.refit().values)
         if learner is not None and (t + 1) % refit_every == 0:
             current = np.asarray(learner.refit().values)
     loss = np.where(act, 0.0, stream.gap)
@@ -119,7 +132,7 @@ def within(a: NDArray[np.float64], b: NDArray[np.float64], *, tol: float = 0.05,
 def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs, *, lam: float, c_fast: float,
            c_slow: float, explore: float = 0.02, half_life: float = 2000.0, prior_weight: float = 30.0,
            refit_every: int = 20, window: int = 100, repeats: int = 20, h: float = 10.0, warmup: int = 200,
-           seed: int = 0) -> dict[str, Any]:
+           seed: int = 0, anchor_weight: float | None = 5.0) -> dict[str, Any]:
     """The experiment of the module docstring; returns its figures (and per-window rewards)."""
     day_table, new_table = fit_table(day_cal), fit_table(new_cal)
     stream = Pairs.concat(day_stream, new_stream)
@@ -129,7 +142,8 @@ def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs,
     ref = residual_reference(day_table, day_cal)
     det = CusumDetector(h=h, warmup=warmup, reference=ref)
     online = run_policy(day_table, stream, online=True, explore=explore, half_life=half_life,
-                        prior_weight=prior_weight, refit_every=refit_every, seed=seed, detector=det, threshold=thr)
+                        prior_weight=prior_weight, refit_every=refit_every, seed=seed, detector=det, threshold=thr,
+                        anchor_weight=anchor_weight)
     fresh = run_policy(new_table, stream, threshold=thr)
     r = {name: rewards(run, lam=lam, c_fast=c_fast, c_slow=c_slow)
          for name, run in (("static", static), ("online", online), ("fresh", fresh))}
@@ -144,7 +158,7 @@ def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs,
         d = CusumDetector(h=h, warmup=warmup, reference=ref)
         run = run_policy(day_table, day_stream.take(idx), online=True, explore=explore, half_life=half_life,
                          prior_weight=prior_weight, refit_every=refit_every, seed=seed + 1 + i, detector=d,
-                         threshold=thr)
+                         threshold=thr, anchor_weight=anchor_weight)
         false_alarms += run["alarm_at"] is not None
     windows = []
     for w0 in range(0, len(new_stream) - window + 1, window):
@@ -152,7 +166,8 @@ def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs,
     shadow_calls = int(online["shadow"].sum())
     return {
         "lam": lam, "c_fast_s": c_fast, "c_slow_s": c_slow, "explore": explore, "half_life": half_life,
-        "prior_weight": prior_weight, "refit_every": refit_every, "window": window, "frames": len(stream),
+        "prior_weight": prior_weight, "anchor_weight": anchor_weight, "refit_every": refit_every,
+        "window": window, "frames": len(stream),
         "switch_at": switch, "windows": windows,
         "post_switch_mean_reward": {name: float(v.mean()) for name, v in post.items()},
         "slow_share_post_switch": {name: float(run["act"][switch:].mean())
@@ -208,6 +223,25 @@ def model_pairs(fast: Any, slow: Any, split: str, start: int, n: int, conditions
         raise ValueError("the fast tier emits no gap_head score: the drift replay needs the shipped fast tier")
     return Pairs(np.asarray(p["score:gap_head"], dtype=float)[keep],
                  np.asarray(squared_l2(p["y_fast"], p["y_slow"]), dtype=float)[keep])
+
+
+def cached_pairs(path: Path, key: dict[str, Any], make: Callable[[], Pairs]) -> Pairs:
+    """The pairs saved at ``path`` if they were made with ``key`` (models, scene, conditions, frames, seed),
+    else ``make()``'s, saved there: rerunning the replay with other learner settings renders nothing."""
+    stamp = json.dumps(key, sort_keys=True)
+    if path.exists():
+        try:
+            with np.load(path) as z:
+                if str(z["key"]) == stamp:
+                    return Pairs(np.asarray(z["score"], dtype=float), np.asarray(z["gap"], dtype=float))
+        except (OSError, ValueError, KeyError):
+            pass  # unreadable or another format: made again
+    pairs = make()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, key=np.asarray(stamp), score=pairs.score, gap=pairs.gap)
+    os.replace(tmp, path)
+    return pairs
 
 
 def measured_costs(fast: Any, slow: Any, repeats: int = 30) -> tuple[float, float]:

@@ -19,6 +19,10 @@ of its traffic.
 ``half_life`` updates old samples count half, so the table follows drift; the prior is not forgotten
 (it is the fallback of a row that stops receiving samples).
 
+**After an alarm** (:meth:`OnlineGapTable.reanchor`) the evidence from before the change is dropped and
+the rows' fallback rises to what the samples since the change showed, so that a row that only
+exploration reaches does not keep the old, too low value for thousands of frames.
+
 :class:`CusumDetector` is a two-sided CUSUM on log-ratio residuals ``log((gap + floor) / (predicted +
 floor))``, standardized through the empirical distribution of reference residuals: the alarm says that
 the calibration the edge started with no longer predicts its
@@ -35,6 +39,7 @@ import os
 import tempfile
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from statistics import NormalDist
@@ -70,9 +75,12 @@ class OnlineGapTable:
     (1, [0.0174, 0.0174])
     """
 
-    def __init__(self, prior: GapTable, *, half_life: float = 2000.0, prior_weight: float = 30.0) -> None:
+    def __init__(self, prior: GapTable, *, half_life: float = 2000.0, prior_weight: float = 30.0,
+                 recent: int = 1024) -> None:
         if not (half_life > 0 and math.isfinite(prior_weight) and prior_weight > 0):
             raise ConfigError("half_life and prior_weight must be > 0")
+        if recent < 1:
+            raise ConfigError("recent must be >= 1")
         self.prior = prior
         self.half_life = float(half_life)
         self.prior_weight = float(prior_weight)
@@ -83,6 +91,11 @@ class OnlineGapTable:
         self._w = np.zeros(len(prior.values))
         self._s = np.zeros(len(prior.values))
         self._scale = 1.0
+        # what the rows fall back on: the shipped values until an alarm re-anchors them (:meth:`reanchor`)
+        self._anchor = self._prior_values.copy()
+        self._anchor_weight = self.prior_weight
+        self.anchored: dict[str, Any] | None = None
+        self._recent: deque[tuple[int, float, float]] = deque(maxlen=int(recent))
         self.updates = 0
         self.version = 0
         self.refitted_at: float | None = None
@@ -98,14 +111,52 @@ class OnlineGapTable:
             raise ConfigError(f"a sample needs a finite feature, a gap >= 0 and a weight > 0 (got {f}, {g}, {w})")
         k = int(np.searchsorted(self._cuts, f, side="right"))
         with self._lock:
-            self._scale *= self._decay
-            if self._scale < 1e-200:  # renormalize long before the float runs out
-                self._w *= self._scale
-                self._s *= self._scale
-                self._scale = 1.0
-            self._w[k] += w / self._scale
-            self._s[k] += w * g / self._scale
+            self._add(k, g, w)
+            self._recent.append((k, g, w))
             self.updates += 1
+
+    def _add(self, k: int, g: float, w: float) -> None:
+        self._scale *= self._decay
+        if self._scale < 1e-200:  # renormalize long before the float runs out
+            self._w *= self._scale
+            self._s *= self._scale
+            self._scale = 1.0
+        self._w[k] += w / self._scale
+        self._s[k] += w * g / self._scale
+
+    def reanchor(self, since: int, *, weight: float = 5.0) -> dict[str, Any]:
+        """After a drift alarm: trust only the evidence since the change, and no row below what it showed.
+
+        The evidence is dropped except for the last ``since`` samples (the alarm's ``since_onset``; at most
+        the ``recent`` held), which are learned again; every row's fallback becomes the larger of its
+        shipped value and the weighted mean gap of those samples, worth ``weight`` samples. The rows whose
+        fallback is now above the decision threshold are offloaded, so they learn from every frame (weight
+        1) instead of from exploration's few, until their own samples say they are cheap again: after an
+        alarm the selector errs on the side of the slow tier, which is the safe side. Refit to apply.
+
+        >>> prior = GapTable("score:g", cuts=(0.0,), values=(0.001, 0.01), counts=(100, 100), method="isotonic")
+        >>> t = OnlineGapTable(prior, half_life=1e9, prior_weight=30)
+        >>> for _ in range(10):
+        ...     t.update(1.0, 0.05)              # the offloaded frames' gaps jump
+        >>> t.reanchor(5)["level"], [round(v, 3) for v in t.refit().values]   # row 0 has no samples: 0.05
+        (0.05, [0.05, 0.05])
+        """
+        if not (math.isfinite(weight) and weight > 0) or since < 0:
+            raise ConfigError("reanchor needs since >= 0 and a weight > 0")
+        with self._lock:
+            keep = list(self._recent)[len(self._recent) - min(int(since), len(self._recent)):]
+            wsum = sum(w for _, _, w in keep)
+            level = (sum(w * g for _, g, w in keep) / wsum) if wsum > 0 else float(self._prior_values.max())
+            self._w[:] = 0.0
+            self._s[:] = 0.0
+            self._scale = 1.0
+            for k, g, w in keep:
+                self._add(k, g, w)
+            self._anchor = np.maximum(self._prior_values, level)
+            self._anchor_weight = float(weight)
+            self.anchored = {"at_update": self.updates, "kept": len(keep), "level": level, "weight": float(weight),
+                             "time": time.time()}
+            return dict(self.anchored)
 
     def evidence(self) -> np.ndarray:
         """The (forgotten) sample weight each row holds now, the prior left out."""
@@ -116,9 +167,9 @@ class OnlineGapTable:
         """A new table from the rows' posterior means, made monotone as the prior is; becomes :attr:`table`."""
         with self._lock:
             w, s = self._w * self._scale, self._s * self._scale
-        n0 = self.prior_weight
+            n0, anchor = self._anchor_weight, self._anchor
         wt = w + n0
-        means = (s + n0 * self._prior_values) / wt
+        means = (s + n0 * anchor) / wt
         inc = self.prior.increasing
         if inc is None:
             values = means
@@ -149,6 +200,10 @@ class OnlineGapTable:
             self._w[:] = 0.0
             self._s[:] = 0.0
             self._scale = 1.0
+            self._anchor = self._prior_values.copy()
+            self._anchor_weight = self.prior_weight
+            self.anchored = None
+            self._recent.clear()
             self.updates = 0
             self.version += 1
             self._table = self.prior
@@ -160,7 +215,9 @@ class OnlineGapTable:
             w, s = (self._w * self._scale).tolist(), (self._s * self._scale).tolist()
             return {"schema": SCHEMA, "prior": _identity(self.prior), "half_life": self.half_life,
                     "prior_weight": self.prior_weight, "weights": w, "sums": s, "updates": self.updates,
-                    "version": self.version, "refitted_at": self.refitted_at, "saved_at": time.time()}
+                    "version": self.version, "refitted_at": self.refitted_at, "saved_at": time.time(),
+                    "anchor": None if self.anchored is None else {"values": self._anchor.tolist(),
+                                                                  "weight": self._anchor_weight, **self.anchored}}
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the state atomically (a temporary file beside it, then a rename)."""
@@ -201,6 +258,14 @@ class OnlineGapTable:
             if (w < 0).any() or (s < 0).any():
                 raise ValueError("weights and sums must be >= 0")
             t._w, t._s = w, s
+            anchor = data.get("anchor")
+            if anchor is not None:
+                a = np.asarray(anchor["values"], dtype=float)
+                aw = float(anchor["weight"])
+                if a.shape != t._w.shape or not np.isfinite(a).all() or (a < 0).any() or not (aw > 0):
+                    raise ValueError("the anchor needs finite values >= 0, one per row, and a weight > 0")
+                t._anchor, t._anchor_weight = a, aw
+                t.anchored = {k: anchor[k] for k in ("at_update", "kept", "level", "weight", "time")}
             t.updates = int(data["updates"])
             t.version = int(data["version"])
         except (KeyError, TypeError, ValueError, ConfigError) as exc:
@@ -241,7 +306,9 @@ class CusumDetector:
     standard normal while nothing drifts, whatever the shape of the gaps (they are heavy-tailed: on
     exponential gaps a plain ``(r - mean) / sd`` doubles the false alarms that the theory below gives).
     Then ``S+ = max(0, S+ + z - k)``, ``S- = max(0, S- - z - k)``, and the alarm fires when either
-    exceeds ``h``. With the defaults (``k = 0.5``, ``h = 10``) a stationary stream raises a false alarm
+    exceeds ``h``. The alarm records the change's onset, the last sample at which the alarming side's
+    statistic was 0 (the CUSUM's maximum-likelihood change point), and ``since_onset``, the samples since.
+    With the defaults (``k = 0.5``, ``h = 10``) a stationary stream raises a false alarm
     about once in 140,000 samples per side on average (Siegmund's approximation; once in 70,000 for
     either side, so about 1.4% of streams of 1,000 samples), and a shift of one standard deviation is
     caught in about 20 samples.
@@ -250,8 +317,8 @@ class CusumDetector:
     >>> d = CusumDetector(reference=rng.standard_normal(20_000))
     >>> any(d.update(x) for x in rng.standard_normal(500)), any(d.update(x) for x in rng.normal(3, 1, 20))
     (False, True)
-    >>> d.alarm["direction"], d.alarm["index"] < 505
-    ('up', True)
+    >>> d.alarm["direction"], d.alarm["index"] < 505, 0 < d.alarm["since_onset"] <= 20
+    ('up', True, True)
     """
 
     def __init__(self, *, k: float = 0.5, h: float = 10.0, warmup: int = 200, floor: float = 1e-6,
@@ -266,6 +333,8 @@ class CusumDetector:
         self.n = 0
         self.s_hi = 0.0
         self.s_lo = 0.0
+        self._zero_hi = 0  # the last sample at which each side's statistic was 0: the change's onset
+        self._zero_lo = 0
         self.alarm: dict[str, Any] | None = None
 
     def set_reference(self, residuals: ArrayLike) -> None:
@@ -301,16 +370,23 @@ class CusumDetector:
         z = self.standardize(float(r))
         self.s_hi = max(0.0, self.s_hi + z - self.k)
         self.s_lo = max(0.0, self.s_lo - z - self.k)
+        if self.s_hi == 0.0:
+            self._zero_hi = self.n
+        if self.s_lo == 0.0:
+            self._zero_lo = self.n
         if self.alarm is None and max(self.s_hi, self.s_lo) > self.h:
+            up = self.s_hi > self.s_lo
+            onset = self._zero_hi if up else self._zero_lo
             self.alarm = {"index": self.n, "time": time.time() if now is None else now,
-                          "direction": "up" if self.s_hi > self.s_lo else "down",
-                          "statistic": max(self.s_hi, self.s_lo)}
+                          "direction": "up" if up else "down", "statistic": max(self.s_hi, self.s_lo),
+                          "onset": onset, "since_onset": self.n - onset}
             return True
         return False
 
     def reset(self) -> None:
         """Clear the statistics and the alarm (the reference is kept)."""
         self.s_hi = self.s_lo = 0.0
+        self._zero_hi = self._zero_lo = self.n
         self.alarm = None
 
     @property

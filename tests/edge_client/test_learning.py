@@ -110,3 +110,42 @@ async def test_no_shadow_call_while_the_cloud_is_unreachable():
                 assert r["model"] == "fast" and not r["degraded"]
             await asyncio.sleep(0.1)
             assert flaky.calls == calls and learner.explore_failed == failed >= 1 and learner.explored == 0
+
+
+@pytest.mark.parametrize("reanchor", [True, False])
+def test_the_drift_alarm_reanchors_the_learned_table_unless_told_not_to(tmp_path, reanchor):
+    import numpy as np
+
+    from edge_client.learning import Learner
+    from edge_client.settings import EdgeSettings
+    from tests.service_helpers import scored_calibration
+
+    cal = scored_calibration()
+    table = cal.table
+    assert table is not None
+    learner = Learner(cal, EdgeSettings(cloud_token="t", online_learning=True, drift_warmup=100,
+                                        drift_reanchor=reanchor,
+                                        drift_anchor_weight=5.0, state_dir=tmp_path))
+    rng = np.random.default_rng(0)
+    low = float(table.cuts[0]) - 1.0  # the lowest row: the one a policy keeps local
+    for _ in range(300):  # the shipped condition
+        f = float(rng.uniform(table.cuts[0] - 1, table.cuts[-1] + 1))
+        learner.observe(f, float(table.lookup(f)) * float(rng.exponential()))
+    assert learner.detector.alarm is None and learner.online.anchored is None
+    high = float(table.cuts[-1]) + 1.0
+    big = 20 * max(table.values)
+    for _ in range(60):  # the offloaded (high-score) frames' gaps jump
+        learner.observe(high, big * float(rng.exponential()))
+    alarm = learner.detector.alarm
+    assert alarm is not None and alarm["since_onset"] >= 1
+    snap = learner.snapshot()
+    if reanchor:
+        assert snap["anchored"]["kept"] == alarm["since_onset"]
+        # the row nothing has reached since the change no longer says "cheap"
+        assert float(learner.online.table.lookup(low)) > 5 * max(table.values)
+        learner.refit_and_save()
+        back = Learner(cal, EdgeSettings(cloud_token="t", online_learning=True, state_dir=tmp_path))
+        assert back.online.table.values == learner.online.table.values and back.online.anchored is not None
+    else:
+        assert snap["anchored"] is None
+        assert float(learner.online.table.lookup(low)) < 2 * float(table.lookup(low))

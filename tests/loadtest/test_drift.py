@@ -48,3 +48,39 @@ def test_within_finds_where_two_reward_streams_stay_together():
     b = np.full(600, -1.0)
     assert within(a, b, window=50) == 347  # the first trailing window with at most 2 of 50 frames at -2 (5%)
     assert within(np.full(100, -2.0), np.full(100, -1.0), window=50) is None
+
+
+def test_reanchoring_on_the_alarm_catches_up_sooner_than_learning_through_exploration_alone():
+    rng = np.random.default_rng(3)
+    parts = (_pairs(rng, 4000, drifted=False), _pairs(rng, 4000, drifted=True), _pairs(rng, 3000, drifted=False),
+             _pairs(rng, 3000, drifted=True))
+    kw = dict(lam=0.015, c_fast=0.008, c_slow=0.032, explore=0.02, half_life=500, refit_every=20, window=200,
+              repeats=4, seed=1)
+    plain = replay(*parts, anchor_weight=None, **kw)
+    anchored = replay(*parts, **kw)
+    assert anchored["alarm_after"] == plain["alarm_after"] is not None  # the same alarm, acted on
+    assert anchored["online_within_5pct_after"] is not None
+    assert plain["online_within_5pct_after"] is None or \
+        anchored["online_within_5pct_after"] < plain["online_within_5pct_after"]
+    m, p = anchored["post_switch_mean_reward"], plain["post_switch_mean_reward"]
+    assert m["online"] > p["online"]
+    assert anchored["false_alarm_runs"] == plain["false_alarm_runs"] <= 1
+
+
+def test_the_pairs_are_made_once_per_key_and_a_bad_cache_is_made_again(tmp_path):
+    from loadtest.drift import cached_pairs
+
+    made = []
+
+    def make():
+        made.append(1)
+        return Pairs(np.arange(3.0), np.full(3, 0.5))
+
+    path = tmp_path / "pairs.npz"
+    a = cached_pairs(path, {"frames": 3}, make)
+    b = cached_pairs(path, {"frames": 3}, make)
+    assert len(made) == 1 and np.array_equal(a.score, b.score) and np.array_equal(a.gap, b.gap)
+    cached_pairs(path, {"frames": 4}, make)  # another key: made again
+    path.write_bytes(b"not an npz")
+    cached_pairs(path, {"frames": 4}, make)
+    assert len(made) == 3 and [p.name for p in tmp_path.iterdir()] == ["pairs.npz"]

@@ -193,3 +193,45 @@ def test_the_reference_is_taken_from_the_warmup_and_the_log_ratio_residual_is_sc
     assert d.alarm is None and d.s_hi == 0.0
     with pytest.raises(ConfigError):
         CusumDetector(h=0)
+
+
+def test_the_alarm_dates_the_change_at_the_last_zero_of_its_statistic():
+    rng = np.random.default_rng(5)
+    d = CusumDetector(reference=rng.standard_normal(20_000))
+    fired = [d.update(x) for x in np.r_[rng.standard_normal(1000), rng.normal(2.0, 1.0, 200)]]
+    assert fired.count(True) == 1
+    a = d.alarm
+    assert a is not None and a["direction"] == "up" and 1000 < a["index"] < 1030
+    assert abs(a["onset"] - 1000) <= 6 and a["since_onset"] == a["index"] - a["onset"]
+    d.reset()
+    d.update(5.0)
+    d.update(5.0)
+    assert d.alarm is None and d.to_dict()["s_up"] > 0  # the onset of a second change starts at the reset
+
+
+def test_reanchoring_keeps_the_samples_since_the_change_and_raises_no_row_below_what_they_showed(tmp_path):
+    t = OnlineGapTable(PRIOR, half_life=1e9, prior_weight=30)
+    for _ in range(500):  # the old condition, every row
+        for c, v in zip(CENTERS, PRIOR.values, strict=True):
+            t.update(c, v)
+    for _ in range(40):  # after the change: only the top row is seen, and its gaps are ten times larger
+        t.update(CENTERS[3], 0.08)
+    info = t.reanchor(40, weight=5.0)
+    assert info["kept"] == 40 and info["level"] == pytest.approx(0.08)
+    np.testing.assert_allclose(t.evidence(), [0, 0, 0, 40])  # the old condition's evidence is gone
+    v = t.refit().values
+    assert min(v) == pytest.approx(0.08)  # the rows nothing has reached since fall back on the change's level
+    for _ in range(200):  # a row that turns out cheap learns it from its own samples
+        t.update(CENTERS[0], 0.001)
+    assert t.refit().values[0] < 0.004
+    # the anchor survives a restart; a reset forgets it
+    back = OnlineGapTable.load(t.save(tmp_path / "online_table.json"), PRIOR)
+    assert back.table.values == t.table.values and back.anchored == t.anchored
+    data = json.loads((tmp_path / "online_table.json").read_text())
+    (tmp_path / "bad.json").write_text(json.dumps({**data, "anchor": {**data["anchor"], "values": [1.0]}}))
+    with pytest.raises(CalibrationError, match="anchor"):
+        OnlineGapTable.load(tmp_path / "bad.json", PRIOR)
+    t.reset()
+    assert t.anchored is None and t.refit().values == PRIOR.values
+    with pytest.raises(ConfigError):
+        t.reanchor(-1)
