@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +37,8 @@ from numpy.typing import NDArray
 from selector import GapTable, fit_gap_table
 from selector.online import CusumDetector, OnlineGapTable
 
-__all__ = ["Pairs", "cached_pairs", "describe", "measured_costs", "model_pairs", "replay", "run_policy", "within"]
+__all__ = ["Pairs", "cached_pairs", "decision_time", "describe", "measured_costs", "model_pairs", "replay",
+           "run_policy", "within"]
 
 
 @dataclass(frozen=True)
@@ -179,7 +181,37 @@ def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs,
         "exploration_cost_s_per_frame": shadow_calls * c_slow / len(stream),
         "tables": {"day": day_table.to_dict(), "new": new_table.to_dict()}, "alarm_reference_residuals": int(ref.size),
         "day_mean_gap": float(day_cal.gap.mean()), "new_mean_gap": float(new_cal.gap.mean()),
+        "decision_time_us": decision_time(day_table, stream.score[:2000]),
     }
+
+
+def decision_time(table: GapTable, scores: NDArray[np.float64], *, repeats: int = 5) -> dict[str, float]:
+    """The selector's own work per frame, in microseconds (median of ``repeats`` passes over ``scores``):
+    the table lookup and the whole Lemma 1 decision, with the static table and with an online one on it
+    (the estimators and policy the edge builds)."""
+    from selector import RewardWeights, make_policy
+    from selector.estimators import EmpiricalGap
+    from selector.online import OnlineGap
+
+    online = OnlineGap(OnlineGapTable(table))
+    online.online.refit()
+    weights = RewardWeights.from_lambda(0.1)
+    y = np.zeros(2)
+    name = table.feature.split(":", 1)[1]
+    frames = [{name: float(v)} for v in scores]
+    out: dict[str, float] = {}
+    for label, est in (("static", EmpiricalGap(table)), ("online", online)):
+        policy = make_policy("selector", estimator=est)
+        for what, fn in (("lookup", lambda sc, e=est: e.estimate(y, sc)),
+                         ("decision", lambda sc, p=policy: p.decide(y, 0.047, weights, scores=sc))):
+            best = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                for sc in frames:
+                    fn(sc)
+                best.append((time.perf_counter() - t) / len(frames))
+            out[f"{what}_{label}_us"] = 1e6 * float(np.median(best))
+    return out
 
 
 def describe(res: dict[str, Any]) -> str:
@@ -208,6 +240,11 @@ def describe(res: dict[str, Any]) -> str:
     lines.append(f"exploration: {res['shadow_calls']} shadow calls ({100 * res['shadow_share']:.2f}% of frames, "
                  f"setting {100 * res['explore']:.1f}% of the frames kept local), "
                  f"{1e3 * res['exploration_cost_s_per_frame']:.2f} ms of cloud time per frame, no added latency")
+    if "decision_time_us" in res:
+        d = res["decision_time_us"]
+        lines.append(f"selector's own work per frame: table lookup {d['lookup_static_us']:.1f} us static, "
+                     f"{d['lookup_online_us']:.1f} us online; whole decision {d['decision_static_us']:.1f} us "
+                     f"static, {d['decision_online_us']:.1f} us online")
     return "\n".join(lines)
 
 
@@ -246,8 +283,6 @@ def cached_pairs(path: Path, key: dict[str, Any], make: Callable[[], Pairs]) -> 
 
 def measured_costs(fast: Any, slow: Any, repeats: int = 30) -> tuple[float, float]:
     """Median batch-1 latency of each tier on a rendered frame, in seconds (the replay's c_fast, c_slow)."""
-    import time
-
     from perception.dataset import generate
 
     images, _ = generate("test", 1, seed=99)

@@ -41,6 +41,9 @@ def test_the_alarm_fires_after_the_switch_and_not_on_stationary_streams(result):
     assert 0 < result["shadow_share"] <= 0.05  # bounded by its setting
     text = describe(result)
     assert "online within 5% of fresh" in text and "false alarms over 10" in text
+    d = result["decision_time_us"]
+    assert set(d) == {f"{w}_{t}_us" for w in ("lookup", "decision") for t in ("static", "online")}
+    assert all(0 < v < 1e5 for v in d.values()) and "selector's own work per frame" in text
 
 
 def test_within_finds_where_two_reward_streams_stay_together():
