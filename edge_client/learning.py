@@ -14,8 +14,10 @@ Shadow calls go through the same breaker and cost tracker (they also measure ``c
 the cloud is unreachable (``c_slow`` infinite), and at most ``explore_max_in_flight`` at once.
 
 **Drift alarm.** Each sample's realized gap is compared with the *shipped* table's estimate (a CUSUM on the
-log-ratio residual, :class:`~selector.online.CusumDetector`): the alarm says the calibration the edge
-shipped with no longer predicts its traffic, with the time it fired. On the alarm (``drift_reanchor``) the
+log-ratio residual, :class:`~selector.online.CusumDetector`, standardized by the calibration samples' own
+residuals, which the table carries; a table without them takes the first ``drift_warmup`` samples of the
+traffic as the reference): the alarm says the calibration the edge shipped with no longer predicts its
+traffic, with the time it fired. On the alarm (``drift_reanchor``) the
 learned table drops the evidence from before the change and no row falls back below the mean gap of the
 samples since (:meth:`~selector.online.OnlineGapTable.reanchor`): the rows that the shipped table kept
 local are offloaded until their own samples show them cheap, instead of waiting for exploration's few.
@@ -58,7 +60,10 @@ class Learner:
         self.online = self._load() or OnlineGapTable(self.static, half_life=settings.online_half_life,
                                                      prior_weight=settings.online_prior_weight)
         self.estimator = OnlineGap(self.online)
-        self.detector = CusumDetector(h=settings.drift_threshold, warmup=settings.drift_warmup)
+        ref = self.static.residual_quantiles
+        self.detector = CusumDetector(h=settings.drift_threshold, warmup=settings.drift_warmup,
+                                      reference=None if ref is None else np.asarray(ref),
+                                      reference_of=None if ref is None else sum(self.static.counts))
         self.explore_share = float(settings.explore_share)
         self._coin = np.random.default_rng([settings.random_seed, 7])
         self.samples = 0

@@ -16,9 +16,9 @@ The replay uses the models' outputs on rendered frames (``y_fast``, the gap scor
 policy sees the same frames and the Lemma 1 reward of each decision is known:
 ``-(L(y_answer, y_slow) + lambda * (c_fast + calls * c_slow))``. It prints the reward per window after the
 switch, the frames the online selector needs to come within 5% of the fresh one, the frames the drift alarm
-(a CUSUM on the log ratio of realized to shipped-table gaps, standardized by the residuals of the day
-calibration pairs) needs to fire, and the false-alarm rate of the same alarm over repeated stationary
-streams (day frames only, resampled) of the same length.
+(a CUSUM on the log ratio of realized to shipped-table gaps, standardized by the quantiles of the day
+calibration pairs' residuals that the table carries, as on the edge) needs to fire, and the false-alarm
+rate of the same alarm over repeated stationary streams (day frames only, resampled) of the same length.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from selector import GapTable, fit_gap_table
+from selector.estimators import log_ratio_residuals
 from selector.online import CusumDetector, OnlineGapTable
 
 __all__ = ["Pairs", "cached_pairs", "decision_time", "describe", "measured_costs", "model_pairs", "replay",
@@ -68,10 +69,12 @@ def fit_table(p: Pairs, *, n_bins: int = 24, min_count: int = 50) -> GapTable:
                          min_count=min_count)
 
 
-def residual_reference(table: GapTable, p: Pairs, floor: float = 1e-6) -> NDArray[np.float64]:
-    """The log-ratio residuals of calibration pairs against their table: the alarm's reference, from
-    thousands of samples instead of the first few hundred of the stream."""
-    return np.log((p.gap + floor) / (np.asarray(table.lookup(p.score), dtype=float) + floor))
+def residual_reference(table: GapTable, p: Pairs) -> tuple[NDArray[np.float64], int | None]:
+    """The alarm's reference, as the edge takes it: the quantiles of the calibration pairs' residuals that
+    the table carries and how many pairs they summarize; else the residuals of ``p`` against it."""
+    if table.residual_quantiles is not None:
+        return np.asarray(table.residual_quantiles, dtype=float), sum(table.counts)
+    return log_ratio_residuals(p.gap, np.asarray(table.lookup(p.score), dtype=float)), None
 
 
 def run_policy(table: GapTable, stream: Pairs, *, threshold: float, online: bool = False, explore: float = 0.0,
@@ -141,8 +144,8 @@ def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs,
     switch = len(day_stream)
     thr = lam * c_slow
     static = run_policy(day_table, stream, threshold=thr)
-    ref = residual_reference(day_table, day_cal)
-    det = CusumDetector(h=h, warmup=warmup, reference=ref)
+    ref, ref_of = residual_reference(day_table, day_cal)
+    det = CusumDetector(h=h, warmup=warmup, reference=ref, reference_of=ref_of)
     online = run_policy(day_table, stream, online=True, explore=explore, half_life=half_life,
                         prior_weight=prior_weight, refit_every=refit_every, seed=seed, detector=det, threshold=thr,
                         anchor_weight=anchor_weight)
@@ -157,7 +160,7 @@ def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs,
     false_alarms = 0
     for i in range(repeats):
         idx = rng.integers(0, len(day_stream), len(stream))
-        d = CusumDetector(h=h, warmup=warmup, reference=ref)
+        d = CusumDetector(h=h, warmup=warmup, reference=ref, reference_of=ref_of)
         run = run_policy(day_table, day_stream.take(idx), online=True, explore=explore, half_life=half_life,
                          prior_weight=prior_weight, refit_every=refit_every, seed=seed + 1 + i, detector=d,
                          threshold=thr, anchor_weight=anchor_weight)
@@ -179,7 +182,8 @@ def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs,
         "false_alarm_runs": false_alarms, "stationary_runs": repeats,
         "shadow_calls": shadow_calls, "shadow_share": shadow_calls / len(stream),
         "exploration_cost_s_per_frame": shadow_calls * c_slow / len(stream),
-        "tables": {"day": day_table.to_dict(), "new": new_table.to_dict()}, "alarm_reference_residuals": int(ref.size),
+        "tables": {"day": day_table.to_dict(), "new": new_table.to_dict()},
+        "alarm_reference_residuals": int(ref_of or ref.size),
         "day_mean_gap": float(day_cal.gap.mean()), "new_mean_gap": float(new_cal.gap.mean()),
         "decision_time_us": decision_time(day_table, stream.score[:2000]),
     }

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -31,7 +31,9 @@ __all__ = [
     "GapTable",
     "LinearRegressionBound",
     "LossGapEstimator",
+    "RESIDUAL_FLOOR",
     "fit_gap_table",
+    "log_ratio_residuals",
 ]
 
 
@@ -156,7 +158,11 @@ class GapTable:
     records ``source``, the identity of the model that emitted the calibration scores, so that a service can
     refuse a table fitted on another model (:meth:`check_source`). ``score_quantiles`` are quantiles of the
     feature on the calibration samples, at evenly spaced levels from 0 to 1: they turn a target slow-call
-    share into a cut on the feature (:meth:`feature_at_share`).
+    share into a cut on the feature (:meth:`feature_at_share`). ``residual_quantiles`` are quantiles of the
+    calibration samples' log-ratio residuals ``log((gap + floor) / (value + floor))`` against the table
+    (:func:`log_ratio_residuals`): the reference of a drift alarm on the table's traffic
+    (:class:`selector.online.CusumDetector`), so that it does not have to assume that the first frames it
+    sees are of the calibration's conditions.
     """
 
     feature: str
@@ -169,6 +175,7 @@ class GapTable:
     center: tuple[float, ...] | None = None
     score_quantiles: tuple[float, ...] | None = None
     source: str | None = None
+    residual_quantiles: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.method not in ("isotonic", "binned"):
@@ -187,6 +194,10 @@ class GapTable:
         if q is not None and (len(q) < 2 or not all(math.isfinite(v) for v in q)
                               or any(b < a for a, b in zip(q, q[1:], strict=False))):
             raise CalibrationError("gap table score_quantiles must be >= 2 finite, non-decreasing values")
+        r = self.residual_quantiles
+        if r is not None and (len(r) < 2 or not all(math.isfinite(v) for v in r)
+                              or any(b < a for a, b in zip(r, r[1:], strict=False))):
+            raise CalibrationError("gap table residual_quantiles must be >= 2 finite, non-decreasing values")
         if self.center is not None and score_name(self.feature) is not None:
             raise CalibrationError("a table keyed on a score has no center")
 
@@ -260,6 +271,7 @@ class GapTable:
             "center": None if self.center is None else list(self.center),
             "score_quantiles": None if self.score_quantiles is None else list(self.score_quantiles),
             "source": self.source,
+            "residual_quantiles": None if self.residual_quantiles is None else list(self.residual_quantiles),
         }
 
     @classmethod
@@ -277,6 +289,8 @@ class GapTable:
                 score_quantiles=(None if data.get("score_quantiles") is None
                                  else tuple(float(q) for q in data["score_quantiles"])),
                 source=None if data.get("source") is None else str(data["source"]),
+                residual_quantiles=(None if data.get("residual_quantiles") is None
+                                    else tuple(float(q) for q in data["residual_quantiles"])),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"malformed gap table: {exc}") from exc
@@ -473,8 +487,9 @@ def fit_gap_table(
                 i = max(j - 1, 0)
             else:
                 i += 1
-        return GapTable(feature, tuple(float(c) for c in edges), tuple(vals),
-                        tuple(int(w) for w in wts), "binned", target, None, ctr, quantiles, source)
+        table = GapTable(feature, tuple(float(c) for c in edges), tuple(vals),
+                         tuple(int(w) for w in wts), "binned", target, None, ctr, quantiles, source)
+        return _with_residuals(table, x, g, n_quantiles)
 
     if method != "isotonic":
         raise ConfigError(f"method must be 'isotonic' or 'binned', got {method!r}")
@@ -488,5 +503,26 @@ def fit_gap_table(
     vals, wts, sizes = _merge_blocks(vals, wts, sizes, min_count, n_bins)
     bounds = np.cumsum(sizes)[:-1]  # index of the first unique value of each block after the first
     iso_cuts = [float(0.5 * (ux[b - 1] + ux[b])) for b in bounds]
-    return GapTable(feature, tuple(iso_cuts), tuple(float(v) for v in vals),
-                    tuple(int(w) for w in wts), "isotonic", target, increasing, ctr, quantiles, source)
+    table = GapTable(feature, tuple(iso_cuts), tuple(float(v) for v in vals),
+                     tuple(int(w) for w in wts), "isotonic", target, increasing, ctr, quantiles, source)
+    return _with_residuals(table, x, g, n_quantiles)
+
+
+#: what keeps a log-ratio residual finite where a gap or a prediction is 0
+RESIDUAL_FLOOR = 1e-6
+
+
+def log_ratio_residuals(gaps: ArrayLike, predicted: ArrayLike, floor: float = RESIDUAL_FLOOR) -> NDArray[np.float64]:
+    """``log((gap + floor) / (predicted + floor))``, per sample (gaps and predictions below 0 count as 0)."""
+    g = np.maximum(np.asarray(gaps, dtype=float), 0.0)
+    p = np.maximum(np.asarray(predicted, dtype=float), 0.0)
+    return np.asarray(np.log((g + floor) / (p + floor)), dtype=float)
+
+
+def _with_residuals(table: GapTable, x: NDArray[np.float64], g: NDArray[np.float64], n_quantiles: int) -> GapTable:
+    """The table with the quantiles of its calibration samples' residuals (for a Lemma 1 gap, which is >= 0)."""
+    if table.target != "lemma1" or (g < 0).any():
+        return table
+    r = log_ratio_residuals(g, np.asarray(table.lookup(x), dtype=float).reshape(-1))
+    q = tuple(float(v) for v in np.quantile(r, np.linspace(0.0, 1.0, max(n_quantiles, 2))))
+    return replace(table, residual_quantiles=q)

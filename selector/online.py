@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from selector.errors import CalibrationError, ConfigError
-from selector.estimators import GapTable, _pava
+from selector.estimators import RESIDUAL_FLOOR, GapTable, _pava
 from selector.features import Scores
 
 __all__ = ["CusumDetector", "OnlineGap", "OnlineGapTable"]
@@ -182,7 +182,7 @@ class OnlineGapTable:
         p = self.prior
         table = GapTable(p.feature, p.cuts, tuple(float(v) for v in values),
                          tuple(max(1, int(round(c))) for c in wt), p.method, p.target, p.increasing, p.center,
-                         p.score_quantiles, p.source)
+                         p.score_quantiles, p.source, p.residual_quantiles)
         with self._lock:
             self.version += 1
             self.refitted_at = time.time()
@@ -302,7 +302,8 @@ class CusumDetector:
 
     A residual ``r = log((gap + floor) / (predicted + floor))`` is standardized through the empirical
     distribution of reference residuals (``reference``: those of the calibration pairs against their
-    table, or the first ``warmup`` residuals of the stream): ``z = Phi^-1(F_ref(r))``, so that ``z`` is
+    table, or their quantiles, :attr:`~selector.estimators.GapTable.residual_quantiles`; without one, the
+    first ``warmup`` residuals of the stream): ``z = Phi^-1(F_ref(r))``, so that ``z`` is
     standard normal while nothing drifts, whatever the shape of the gaps (they are heavy-tailed: on
     exponential gaps a plain ``(r - mean) / sd`` doubles the false alarms that the theory below gives).
     Then ``S+ = max(0, S+ + z - k)``, ``S- = max(0, S- - z - k)``, and the alarm fires when either
@@ -321,14 +322,15 @@ class CusumDetector:
     ('up', True, True)
     """
 
-    def __init__(self, *, k: float = 0.5, h: float = 10.0, warmup: int = 200, floor: float = 1e-6,
-                 reference: ArrayLike | None = None) -> None:
+    def __init__(self, *, k: float = 0.5, h: float = 10.0, warmup: int = 200, floor: float = RESIDUAL_FLOOR,
+                 reference: ArrayLike | None = None, reference_of: int | None = None) -> None:
         if not (k >= 0 and h > 0 and floor > 0 and warmup >= 2):
             raise ConfigError("k >= 0, h > 0, floor > 0 and warmup >= 2 are required")
         self.k, self.h, self.warmup, self.floor = float(k), float(h), int(warmup), float(floor)
         self._ref: np.ndarray | None = None
+        self._ref_of: int | None = None
         if reference is not None:
-            self.set_reference(reference)
+            self.set_reference(reference, of=reference_of)
         self._warm: list[float] = []
         self.n = 0
         self.s_hi = 0.0
@@ -337,11 +339,15 @@ class CusumDetector:
         self._zero_lo = 0
         self.alarm: dict[str, Any] | None = None
 
-    def set_reference(self, residuals: ArrayLike) -> None:
+    def set_reference(self, residuals: ArrayLike, *, of: int | None = None) -> None:
+        """The reference residuals; with ``of``, they are evenly spaced quantiles (levels 0 to 1) of that
+        many residuals, as a :class:`~selector.estimators.GapTable` keeps them."""
         r = np.sort(np.asarray(residuals, dtype=float).reshape(-1))
         if r.size < 2 or not np.isfinite(r).all():
             raise ConfigError("the reference needs at least 2 finite residuals")
-        self._ref = r
+        if of is not None and of < 2:
+            raise ConfigError("quantiles must summarize at least 2 residuals")
+        self._ref, self._ref_of = r, of
 
     def residual(self, gap: float, predicted: float) -> float:
         return math.log((max(float(gap), 0.0) + self.floor) / (max(float(predicted), 0.0) + self.floor))
@@ -353,10 +359,23 @@ class CusumDetector:
     def standardize(self, r: float) -> float:
         assert self._ref is not None
         ref = self._ref
-        # mid-rank of r among the reference residuals, kept off 0 and 1
         lo = int(np.searchsorted(ref, r, side="left"))
         hi = int(np.searchsorted(ref, r, side="right"))
-        u = (0.5 * (lo + hi) + 0.5) / (ref.size + 1)
+        if self._ref_of is None:
+            # mid-rank of r among the reference residuals, kept off 0 and 1
+            u = (0.5 * (lo + hi) + 0.5) / (ref.size + 1)
+        else:
+            # the quantile function inverted: mid-level of a tie, linear between two quantiles, and beyond
+            # the extreme ones the mid-rank that the extreme of `of` residuals would have
+            m, edge = ref.size - 1, 0.5 / (self._ref_of + 1)
+            if hi > lo:
+                u = 0.5 * (lo + hi - 1) / m
+            elif lo == 0 or lo > m:
+                u = edge if lo == 0 else 1.0 - edge
+            else:
+                a, b = ref[lo - 1], ref[lo]
+                u = (lo - 1 + (r - a) / (b - a)) / m
+            u = min(max(u, edge), 1.0 - edge)
         return _NORMAL.inv_cdf(min(max(u, 1e-9), 1 - 1e-9))
 
     def update(self, r: float, *, now: float | None = None) -> bool:

@@ -235,3 +235,39 @@ def test_reanchoring_keeps_the_samples_since_the_change_and_raises_no_row_below_
     assert t.anchored is None and t.refit().values == PRIOR.values
     with pytest.raises(ConfigError):
         t.reanchor(-1)
+
+
+def test_a_fitted_table_carries_its_residuals_and_the_alarm_needs_no_warmup_from_them():
+    from selector import fit_gap_table
+    from selector.estimators import log_ratio_residuals
+
+    rng = np.random.default_rng(6)
+    s = rng.uniform(-3, 3, 5000)
+    mean = 1e-3 * np.exp(s / 2)
+    table = fit_gap_table(s, rng.exponential(mean), feature="score:gap_head", n_bins=12, min_count=50)
+    q = table.residual_quantiles
+    assert q is not None and len(q) == 201 and list(q) == sorted(q)
+    assert GapTable.from_dict(json.loads(json.dumps(table.to_dict()))) == table
+    assert GapTable.from_dict({k: v for k, v in table.to_dict().items() if k != "residual_quantiles"}) \
+        .residual_quantiles is None  # files written before the field still load
+    # the median residual of exponential gaps against their mean is log(ln 2)
+    assert float(np.median(q)) == pytest.approx(math.log(math.log(2)), abs=0.1)
+    assert float(log_ratio_residuals(0.0, 0.0)) == 0.0
+    # the quantiles standardize as the residuals they summarize do, tails included
+    full = CusumDetector(reference=log_ratio_residuals(rng.exponential(1.0, 5000), 1.0))
+    summary = CusumDetector(reference=np.quantile(np.asarray(full._ref), np.linspace(0, 1, 201)), reference_of=5000)
+    for r in (-12.0, -3.0, -0.37, 0.0, 0.5, 1.5, 2.2, 40.0):
+        assert summary.standardize(r) == pytest.approx(full.standardize(r), abs=0.06)
+    d = CusumDetector(reference=q, reference_of=sum(table.counts), warmup=10_000)  # no warmup: the table's serves
+    new_s = rng.uniform(-3, 3, 3000)
+    calm = [d.observe(float(g), float(table.lookup(x)))
+            for x, g in zip(new_s, rng.exponential(1e-3 * np.exp(new_s / 2)), strict=True)]
+    assert not any(calm)
+    drifted = [d.observe(float(table.lookup(0.0)) * 3 * float(rng.exponential()), float(table.lookup(0.0)))
+               for _ in range(100)]
+    assert any(drifted) and d.alarm is not None and d.alarm["since_onset"] < 40
+    with pytest.raises(Exception, match="residual_quantiles"):
+        GapTable(**{**table.__dict__, "residual_quantiles": (1.0, 0.0)})
+    theorem1 = fit_gap_table(s, rng.normal(0, 1e-3, 5000), feature="score:gap_head", target="theorem1",
+                             increasing=None)
+    assert theorem1.residual_quantiles is None  # a gap that can be negative has no log ratio
