@@ -126,6 +126,8 @@ def test_the_drift_alarm_reanchors_the_learned_table_unless_told_not_to(tmp_path
     learner = Learner(cal, EdgeSettings(cloud_token="t", online_learning=True, drift_warmup=100,
                                         drift_reanchor=reanchor,
                                         drift_anchor_weight=5.0, state_dir=tmp_path))
+    # the alarm's reference is the calibration's own residuals, not the first frames of the traffic
+    assert table.residual_quantiles is not None and learner.detector.reference_size == 201
     rng = np.random.default_rng(0)
     low = float(table.cuts[0]) - 1.0  # the lowest row: the one a policy keeps local
     for _ in range(300):  # the shipped condition
