@@ -549,6 +549,11 @@ def cmd_malformed(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+def _policy_specs(specs: str, lam: float) -> dict[str, dict[str, str]]:
+    """``--policies``: each comma-separated policy spec and the query parameters it stands for."""
+    return {spec: _policy_params(spec, lam) for spec in specs.split(",") if spec.strip()}
+
+
 def cmd_testbed(args: argparse.Namespace) -> int:
     from loadtest import experiments
     from loadtest.generator import Load
@@ -562,7 +567,7 @@ def cmd_testbed(args: argparse.Namespace) -> int:
         return 0
     if args.action == "sweep":
         rates = rates_in_order(args.bandwidths)  # validates them
-        policies = {spec: _policy_params(spec, args.lam) for spec in args.policies.split(",") if spec.strip()}
+        policies = _policy_specs(args.policies, args.lam)
         if not {"fast", "slow"} <= set(policies):
             raise ValueError("keep fast and slow in --policies: each setting is compared with the best of them")
         frames = generated_stream(args.frames, seed=13)
@@ -570,7 +575,7 @@ def cmd_testbed(args: argparse.Namespace) -> int:
         parse_rate(args.bandwidth)
         if args.rates != sorted(args.rates):
             raise ValueError("--rates: give the offered rates from light to heavy")
-        policies = {spec: _policy_params(spec, args.lam) for spec in args.policies.split(",") if spec.strip()}
+        policies = _policy_specs(args.policies, args.lam)
         if "fast" not in policies or not any(k.startswith("selector") for k in policies):
             raise ValueError("keep fast and a selector in --policies: the selector is compared with Fast")
         frames = generated_stream(64, seed=19)

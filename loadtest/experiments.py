@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from loadtest.generator import Load, Record, run_load
-from loadtest.report import analyze
+from loadtest.report import analyze, na
 from loadtest.stream import FrameSet
 from loadtest.testbed import Testbed, parse_rate, rates_in_order
 from selector import RewardWeights
@@ -186,9 +186,6 @@ def congestion_checks(res: dict[str, Any]) -> dict[str, Any]:
 
 
 def format_congestion(res: dict[str, Any]) -> str:
-    def f(x: Any, spec: str) -> str:
-        return "n/a" if x is None else format(x, spec)
-
     lines = [f"uplink {res['bandwidth']} (tbf), lambda = {res['lam']:g}; {res['frames']['frames']} frames of "
              f"{res['frames']['mean_bytes'] / 1e3:.0f} kB cycled, open loop, {res['seconds']:g} s per rate and policy",
              f"{'req/s':>6} {'policy':<20} {'answered':>9} {'503':>4} {'failed':>6} {'slow share':>10} {'shed':>5} "
@@ -198,13 +195,13 @@ def format_congestion(res: dict[str, Any]) -> str:
             lines.append(f"{s['rate']:>6g} {k:<20} {v['answered']:>4}/{v['sent']:<4} {v['refused']:>4} "
                          f"{v['failed'] + v['other_status']:>6} {100 * v['slow_share']:>9.1f}% {v['shed']:>5} "
                          f"{_ms(v['mean_c_slow_ms']).replace(' ms', ''):>9} {1e3 * v['mean_cost']:>8.1f} "
-                         f"{f(v['latency_ms_p99'], '.0f'):>7} {v['mean_loss']:>10.6f} {v['mean_reward']:>13.4e}")
+                         f"{na(v['latency_ms_p99'], '.0f'):>7} {v['mean_loss']:>10.6f} {v['mean_reward']:>13.4e}")
     ch = res["checks"]
     lines.append(f"refused (503) in all runs: {ch['refused']}; failed or other status: {ch['failed']}")
     for k, c in ch["selectors"].items():
         lines.append(f"{k}: slow share {' -> '.join(f'{100 * x:.0f}%' for x in c['slow_share'])} "
                      f"({'falls' if c['share_falls'] else 'does NOT fall'} as the load rises); mean c_slow "
-                     f"{' -> '.join(f(x, '.0f') for x in c['mean_c_slow_ms'])} ms "
+                     f"{' -> '.join(na(x, '.0f') for x in c['mean_c_slow_ms'])} ms "
                      f"({'rises' if c['c_slow_rises'] else 'does NOT rise'}); reward above Fast's at every rate: "
                      f"{'yes' if c['reward_above_fast_at_every_rate'] else 'NO'}")
     return "\n".join(lines)
@@ -385,9 +382,6 @@ def fault_figures(records: Sequence[Record], events: Sequence[dict[str, Any]], r
 
 
 def format_faults(res: dict[str, Any]) -> str:
-    def f(x: Any, spec: str) -> str:
-        return "n/a" if x is None else format(x, spec)
-
     lines = [f"requests sent {res['sent']}, answered {res['answered']}, failed {res['failed']}, answered degraded "
              f"(cloud chosen, call failed) {res['answered_degraded']}, answered fast while the cloud was marked "
              f"unreachable {res['answered_fast_while_unreachable']}, answered by the cloud {res['slow_answers']}",
@@ -395,13 +389,13 @@ def format_faults(res: dict[str, Any]) -> str:
              f"{'to 1st offload after s':>22}"]
     for x in res["faults"]:
         lines.append(f"{x['fault']:<14} {x['requests_during']:>8} {x['slow_during']:>5} {x['fallbacks_during']:>9} "
-                     f"{f(x['p99_ms_during'], '.0f'):>8} {f(x['time_to_first_fallback_s'], '.2f'):>17} "
-                     f"{f(x['time_to_first_offload_after_recovery_s'], '.2f'):>22}")
+                     f"{na(x['p99_ms_during'], '.0f'):>8} {na(x['time_to_first_fallback_s'], '.2f'):>17} "
+                     f"{na(x['time_to_first_offload_after_recovery_s'], '.2f'):>22}")
     m = res.get("edge_rss_mb")
     if m:
         lines.append(f"edge RSS: {m['first']:.0f} MB at start, max {m['max']:.0f} MB, {m['last']:.0f} MB at the end; "
                      f"soak {m['soak_first']:.0f} -> {m['soak_last']:.0f} MB, slope "
-                     f"{f(m['soak_slope_mb_per_min'], '+.2f')} MB/min")
+                     f"{na(m['soak_slope_mb_per_min'], '+.2f')} MB/min")
     return "\n".join(lines)
 
 

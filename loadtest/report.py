@@ -41,7 +41,16 @@ from selector import RewardWeights
 from selector.benchmark import REALIZABLE_BASELINES, headline
 from selector.ranking import sweep_apgr
 
-__all__ = ["PolicyStats", "analyze", "apgr", "oracle_replay", "per_request", "policy_stats"]
+__all__ = ["PolicyStats", "analyze", "apgr", "na", "oracle_replay", "per_request", "policy_stats"]
+
+
+def na(x: Any, spec: str) -> str:
+    """``x`` formatted with ``spec``, or ``n/a`` where there is no figure (``None``).
+
+    >>> na(3.14159, ".2f"), na(None, ".2f")
+    ('3.14', 'n/a')
+    """
+    return "n/a" if x is None else format(x, spec)
 
 
 def _finite(x: float | None) -> float | None:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from loadtest.generator import Load, Record, run_load
+from loadtest.report import na
 from loadtest.stream import Frame
 
 __all__ = ["BEFORE", "capacity_benchmark", "format_capacity", "format_throughput", "measure_throughput",
@@ -79,16 +80,13 @@ def measure_throughput(edge: str, frames: Sequence[Frame], rates: Sequence[float
 
 
 def format_throughput(res: Mapping[str, Any]) -> str:
-    def f(x: Any, spec: str) -> str:
-        return "n/a" if x is None else format(x, spec)
-
     lines = [f"{'offered req/s':>13} {'sent':>6} {'answered':>8} {'refused (503)':>13} {'failed':>6} "
              f"{'achieved req/s':>14} {'p50 ms':>8} {'p99 ms':>8}"]
     for r in [*res["rates"], {"offered_rps": None, **res["closed_loop_4"]}]:
         off = "closed, 4" if r["offered_rps"] is None else f"{r['offered_rps']:.0f}"
         lines.append(f"{off:>13} {r['sent']:>6} {r['answered']:>8} {r['refused']:>13} {r['failed']:>6} "
                      f"{r['achieved_rps']:>14.1f} "
-                     f"{f(r['latency_ms_p50'], '.1f'):>8} {f(r['latency_ms_p99'], '.1f'):>8}")
+                     f"{na(r['latency_ms_p50'], '.1f'):>8} {na(r['latency_ms_p99'], '.1f'):>8}")
     lines.append(f"edge saturation {res['saturation_rps']:.1f} req/s; int8 model alone, batch 1, on "
                  f"{res['raw_measured_on']}: {res['raw_model_images_per_s']:.0f} forward/s, "
                  f"{res['raw_decode_preprocess_forward_per_s']:.0f}/s with PNG decoding and preprocessing; "
@@ -175,9 +173,6 @@ def capacity_benchmark(frames: Sequence[Frame], *, configs: Mapping[str, Mapping
 
 
 def format_capacity(res: Mapping[str, Any]) -> str:
-    def f(x: Any, spec: str) -> str:
-        return "n/a" if x is None else format(x, spec)
-
     lines = [f"hey (pinned to one CPU), {res['requests_per_step']} POSTs of a {res['frame_bytes'] / 1e3:.0f} kB "
              "PNG per step",
              f"{'config':<8} {'policy':<9} {'conns':>5} {'goodput/s':>9} {'answered':>8} {'503':>6} {'other':>5} "
@@ -187,15 +182,15 @@ def format_capacity(res: Mapping[str, Any]) -> str:
             other = sum(r["other_status"].values())
             lines.append(f"{name:<8} {r['policy'].get('policy', ''):<9} {r['concurrency']:>5} "
                          f"{r['goodput_rps']:>9.1f} {r['answered']:>8} {r['refused']:>6} {other:>5} {r['failed']:>6} "
-                         f"{f(r['latency_ms_p50'], '.1f'):>7} {f(r['latency_ms_p99'], '.1f'):>7} "
-                         f"{f(r['refusal_ms_p50'], '.1f'):>10} {f(r['edge_rss_mb'], '.0f'):>7}")
+                         f"{na(r['latency_ms_p50'], '.1f'):>7} {na(r['latency_ms_p99'], '.1f'):>7} "
+                         f"{na(r['refusal_ms_p50'], '.1f'):>10} {na(r['edge_rss_mb'], '.0f'):>7}")
         s = c.get("soak")
         if s:
             lines.append(f"{name:<8} soak: {s['requests']} requests at {s['concurrency']} connections, RSS "
-                         f"{f(s['rss_mb_before'], '.0f')} -> {f(s['rss_mb_after'], '.0f')} MB; answered "
+                         f"{na(s['rss_mb_before'], '.0f')} -> {na(s['rss_mb_after'], '.0f')} MB; answered "
                          f"{s['answered']}, 503 {s['refused']}, failed {s['failed']}; goodput "
-                         f"{f(s.get('goodput_rps'), '.1f')}/s over {f(s.get('seconds'), '.0f')} s, p50 / p99 "
-                         f"{f(s.get('latency_ms_p50'), '.0f')} / {f(s.get('latency_ms_p99'), '.0f')} ms")
+                         f"{na(s.get('goodput_rps'), '.1f')}/s over {na(s.get('seconds'), '.0f')} s, p50 / p99 "
+                         f"{na(s.get('latency_ms_p50'), '.0f')} / {na(s.get('latency_ms_p99'), '.0f')} ms")
     raw = res["raw_pipeline_per_s"]
     lines.append("raw pipeline in one process (decode + preprocess + int8): "
                  + ", ".join(f"batch {b}: {v:.0f} frames/s" for b, v in raw.items()))
