@@ -140,11 +140,12 @@ def distillation_set(
     return {k: np.concatenate([chunks[b][k] for b, _ in bounds]) for k in keys}
 
 
-def _cached_set(path: Path, build: Callable[[], dict[str, NDArray[Any]]], meta: dict[str, Any]) -> dict[str, Any]:
+def _cached_set(path: Path, build: Callable[[], dict[str, NDArray[Any]]], meta: dict[str, Any], *,
+                resumable: bool = False) -> dict[str, Any]:
     """``build()``, kept in ``path`` with ``meta`` and reused while ``meta`` is the same.
 
-    ``build`` may keep partial work in :func:`_parts_dir` ``(path)``: the folder is emptied when its ``meta``
-    differs, and removed once the whole set is written.
+    With ``resumable``, ``build`` may keep partial work in :func:`_parts_dir` ``(path)``: the folder is
+    emptied when its ``meta`` differs, and removed once the whole set is written.
     """
     meta = json.loads(json.dumps(meta))  # tuples become lists, as they come back from the file
     if path.is_file():
@@ -152,16 +153,18 @@ def _cached_set(path: Path, build: Callable[[], dict[str, NDArray[Any]]], meta: 
             if json.loads(str(z["meta"])) == meta:
                 return {k: z[k] for k in z.files if k != "meta"}
     parts = _parts_dir(path)
-    stamp = parts / "meta.json"
-    if parts.is_dir() and (not stamp.is_file() or json.loads(stamp.read_text()) != meta):
-        shutil.rmtree(parts)
-    parts.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(json.dumps(meta))
+    if resumable:
+        stamp = parts / "meta.json"
+        if parts.is_dir() and (not stamp.is_file() or json.loads(stamp.read_text()) != meta):
+            shutil.rmtree(parts)
+        parts.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(json.dumps(meta))
     data = build()
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, meta=np.asarray(json.dumps(meta)), **data)  # type: ignore[arg-type]
     tmp.replace(path)
-    shutil.rmtree(parts, ignore_errors=True)
+    if resumable:
+        shutil.rmtree(parts, ignore_errors=True)
     return data
 
 
@@ -233,11 +236,11 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
     train = _cached_set(out / "data_train.npz", lambda: distillation_set(
         teacher, teacher_pre, pre, "train", cfg.train_start, cfg.n_train, seed=cfg.seed, workers=cfg.workers,
         desc="render train", quiet=quiet, parts=_parts_dir(out / "data_train.npz")),
-        meta | {"split": "train", "start": cfg.train_start, "n": cfg.n_train})
+        meta | {"split": "train", "start": cfg.train_start, "n": cfg.n_train}, resumable=True)
     val = _cached_set(out / "data_val.npz", lambda: distillation_set(
         teacher, teacher_pre, pre, "calibration", cfg.val_start, cfg.n_val, seed=cfg.seed, workers=cfg.workers,
         desc="render val", quiet=quiet, parts=_parts_dir(out / "data_val.npz")),
-        meta | {"split": "calibration", "start": cfg.val_start, "n": cfg.n_val})
+        meta | {"split": "calibration", "start": cfg.val_start, "n": cfg.n_val}, resumable=True)
     data_s = time.perf_counter() - t0
 
     init_seed = cfg.seed if cfg.init_seed is None else cfg.init_seed  # data stay those of ``seed``
