@@ -123,12 +123,13 @@ def rewards(run: dict[str, Any], *, lam: float, c_fast: float, c_slow: float) ->
 
 def within(a: NDArray[np.float64], b: NDArray[np.float64], *, tol: float = 0.05, window: int = 100) -> int | None:
     """The first frame from which the trailing-``window`` mean reward of ``a`` stays within ``tol`` of
-    ``b``'s (rewards are negative: ``|mean_a - mean_b| <= tol * |mean_b|``) to the end; ``None`` if never."""
+    ``b``'s or above it (``mean_a >= mean_b - tol * |mean_b|``) to the end; ``None`` if never. One-sided: a
+    selector that does better than the fresh one has caught up with it."""
     if a.size < window:
         return None
     k = np.ones(window) / window
     ma, mb = np.convolve(a, k, mode="valid"), np.convolve(b, k, mode="valid")
-    ok = np.abs(ma - mb) <= tol * np.abs(mb)
+    ok = ma >= mb - tol * np.abs(mb)
     bad = np.nonzero(~ok)[0]
     first = 0 if bad.size == 0 else int(bad[-1]) + 1
     return None if first >= ok.size else first + window - 1
@@ -190,7 +191,8 @@ def replay(day_cal: Pairs, new_cal: Pairs, day_stream: Pairs, new_stream: Pairs,
 
 
 def decision_time(table: GapTable, scores: NDArray[np.float64], *, repeats: int = 5) -> dict[str, float]:
-    """The selector's own work per frame, in microseconds (median of ``repeats`` passes over ``scores``):
+    """The selector's own work per frame, in microseconds (the best of ``repeats`` passes over ``scores``,
+    as ``timeit`` reports: the slower passes measure what else the machine was doing):
     the table lookup and the whole Lemma 1 decision, with the static table and with an online one on it
     (the estimators and policy the edge builds)."""
     from selector import RewardWeights, make_policy
@@ -214,7 +216,7 @@ def decision_time(table: GapTable, scores: NDArray[np.float64], *, repeats: int 
                 for sc in frames:
                     fn(sc)
                 best.append((time.perf_counter() - t) / len(frames))
-            out[f"{what}_{label}_us"] = 1e6 * float(np.median(best))
+            out[f"{what}_{label}_us"] = 1e6 * min(best)
     return out
 
 

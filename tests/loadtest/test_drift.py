@@ -51,6 +51,7 @@ def test_within_finds_where_two_reward_streams_stay_together():
     b = np.full(600, -1.0)
     assert within(a, b, window=50) == 347  # the first trailing window with at most 2 of 50 frames at -2 (5%)
     assert within(np.full(100, -2.0), np.full(100, -1.0), window=50) is None
+    assert within(np.full(100, -1.0), np.full(100, -2.0), window=50) == 49  # better than b is caught up
 
 
 def test_reanchoring_on_the_alarm_catches_up_sooner_than_learning_through_exploration_alone():
