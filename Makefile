@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 # Extras installed by `make install`: everything (the edge extra includes the cloud and the models).
-EXTRAS ?= loadtest,rover,test
+EXTRAS ?= loadtest,rover,ray,test
 PYTEST_ARGS ?=
 # podman's settings for a host without systemd (see deploy/containers.conf)
 export CONTAINERS_CONF ?= $(CURDIR)/deploy/containers.conf

@@ -17,12 +17,18 @@ __all__ = ["serve"]
 
 
 def serve(prog: str, description: str, settings_cls: type[ServiceSettings], create_app: Callable[[Any], Any],
-          argv: Sequence[str] | None = None) -> int:
+          argv: Sequence[str] | None = None, *,
+          extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
+          runner: Callable[[Any, argparse.Namespace], int | None] | None = None) -> int:
+    """Parse the command line, build the settings and serve. ``extra_args`` adds a service's own flags;
+    ``runner(settings, args)`` may serve another way and return the exit status (``None``: uvicorn)."""
     prefix = str(settings_cls.model_config.get("env_prefix", ""))
     p = argparse.ArgumentParser(prog=prog, description=f"{description} Settings come from {prefix}* environment "
                                 "variables; the flags override host and port.")
     p.add_argument("--host", help=f"bind address ({prefix}HOST)")
     p.add_argument("--port", type=int, help=f"port ({prefix}PORT)")
+    if extra_args is not None:
+        extra_args(p)
     args = p.parse_args(argv)
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
     try:
@@ -31,6 +37,10 @@ def serve(prog: str, description: str, settings_cls: type[ServiceSettings], crea
         print(f"{prog}: invalid settings:\n{exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    if runner is not None:
+        status = runner(settings, args)
+        if status is not None:
+            return status
     import uvicorn
 
     standard = settings.http_stack == "standard"

@@ -1,0 +1,58 @@
+"""``edgecloud-cloud --engine ray``: the cloud tier's replicas on a Ray cluster, until SIGINT or SIGTERM."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from typing import Any
+
+__all__ = ["APP_NAME", "run_on_ray", "start_ray"]
+
+log = logging.getLogger(__name__)
+
+#: the Serve application's name
+APP_NAME = "cloud"
+
+
+def start_ray(*, num_cpus: int | None = None, address: str | None = None) -> None:
+    """Join the cluster at ``address``, or start a local one whose processes talk over loopback only."""
+    import ray
+
+    if address:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    else:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
+
+
+def run_on_ray(settings: Any, *, replicas: int | None, min_replicas: int = 1, max_replicas: int = 4,
+               target_ongoing: float = 4.0, threads: int = 1, num_cpus: int | None = None,
+               address: str | None = None) -> int:
+    """Serve the cloud app on ``settings.host:settings.port`` through Ray Serve's proxy. The replicas read
+    their settings from the ``EDGECLOUD_CLOUD_*`` environment (a local cluster inherits this process's; on
+    an existing cluster, the nodes' own, as the Kubernetes manifests set them)."""
+    import ray
+    from ray import serve
+
+    from cloud_server.ray_app import build_app
+
+    t0 = time.perf_counter()
+    start_ray(num_cpus=num_cpus, address=address)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):  # after ray.init, which installs handlers of its own
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        serve.start(http_options={"host": settings.host, "port": settings.port})
+        serve.run(build_app(replicas=replicas, min_replicas=min_replicas, max_replicas=max_replicas,
+                            target_ongoing=target_ongoing, threads=threads),
+                  name=APP_NAME, route_prefix="/")
+        what = f"{replicas} replicas" if replicas is not None else f"{min_replicas}-{max_replicas} replicas (auto)"
+        log.info("cloud on Ray Serve at http://%s:%d, %s, ready in %.0f s", settings.host, settings.port, what,
+                 time.perf_counter() - t0)
+        stop.wait()
+        log.info("stopping: Serve drains its replicas")
+    finally:
+        serve.shutdown()
+        ray.shutdown()
+    return 0

@@ -1,0 +1,71 @@
+"""The cloud tier on Ray Serve: the deployment's options, the command line, and the same API served by two
+replicas of a local Ray cluster that the command starts and stops."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import httpx
+import pytest
+
+from cloud_server.ray_app import DEPLOYMENT, build_app, deployment_options
+from serving.local import free_port, stop_process, wait_ready
+from tests.service_helpers import png
+
+
+def test_a_fixed_or_an_autoscaled_number_of_replicas_one_cpu_and_one_thread_each():
+    fixed = deployment_options(replicas=2)
+    assert fixed["num_replicas"] == 2 and "autoscaling_config" not in fixed and fixed["name"] == DEPLOYMENT
+    assert fixed["ray_actor_options"] == {"num_cpus": 1.0,
+                                          "runtime_env": {"env_vars": {"EDGECLOUD_CLOUD_THREADS": "1"}}}
+    auto = deployment_options(replicas=None, min_replicas=1, max_replicas=3, target_ongoing=2)
+    assert "num_replicas" not in auto
+    assert auto["autoscaling_config"]["min_replicas"] == 1 and auto["autoscaling_config"]["max_replicas"] == 3
+    assert auto["autoscaling_config"]["target_ongoing_requests"] == 2
+    for bad in ({"replicas": 0}, {"replicas": None, "min_replicas": 3, "max_replicas": 2}):
+        with pytest.raises(ValueError):
+            deployment_options(**bad)
+    with pytest.raises(ValueError, match="unknown argument"):
+        build_app({"replica": "2"})
+    app = build_app({"replicas": "auto", "max_replicas": "2"})
+    assert type(app).__name__ == "Application"
+
+
+def test_the_command_refuses_a_bad_number_of_replicas(capsys):
+    from cloud_server.__main__ import main
+
+    for bad in ("0", "two"):
+        with pytest.raises(SystemExit) as exc:
+            main(["--engine", "ray", "--replicas", bad])
+        assert exc.value.code == 2
+        assert "--replicas" in capsys.readouterr().err
+
+
+def test_two_replicas_on_ray_serve_answer_as_the_plain_service_does(tmp_path):
+    port = free_port()
+    env = {**os.environ, "EDGECLOUD_CLOUD_TOKEN": "ray-t0ken", "EDGECLOUD_CLOUD_HOST": "127.0.0.1",
+           "EDGECLOUD_CLOUD_PORT": str(port)}
+    log = open(tmp_path / "cloud.log", "wb")  # noqa: SIM115 - closed below
+    proc = subprocess.Popen([sys.executable, "-m", "cloud_server", "--engine", "ray", "--replicas", "2",
+                             "--num-cpus", "2"], env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        wait_ready(f"{url}/readyz", timeout=240, proc=proc)
+        with httpx.Client(base_url=url, timeout=30) as c:
+            frame = png()
+            for _ in range(8):
+                r = c.post("/v1/infer", content=frame, headers={"content-type": "image/png",
+                                                                "authorization": "Bearer ray-t0ken"})
+                assert r.status_code == 200 and r.json()["model"] == "slow"
+            r = c.post("/v1/infer", content=frame, headers={"content-type": "image/png"})
+            assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
+            r = c.post("/v1/infer", content=b"not an image", headers={"content-type": "image/png",
+                                                                      "authorization": "Bearer ray-t0ken"})
+            assert 400 <= r.status_code < 500 and "error" in r.json()
+            assert "edgecloud_cloud_requests_total" in c.get("/metrics").text
+    finally:
+        code = stop_process(proc, timeout=60)
+        log.close()
+    assert code == 0, (tmp_path / "cloud.log").read_text()[-3000:]
