@@ -1,6 +1,7 @@
-# One build, four images: `--target cloud` (fp32 ResNet-18), `--target edge` (int8 ResNet-18 + selector; the
-# robot simulator too), `--target loadtest` (the load generator and its plots) and `--target zenoh` (a Zenoh
-# router from the zenoh library, for hosts that cannot pull eclipse/zenoh).
+# One build, five images: `--target cloud` (fp32 ResNet-18), `--target cloud-ray` (the same on Ray Serve),
+# `--target edge` (int8 ResNet-18 + selector; the robot simulator too), `--target loadtest` (the load
+# generator and its plots) and `--target zenoh` (a Zenoh router from the zenoh library, for hosts that
+# cannot pull eclipse/zenoh).
 #
 # BASE_IMAGE is any image with Python 3.11 and its venv module: the public python image by default, or a
 # base made without a registry (deploy/base-image.sh: Debian's own python3). torch comes from
@@ -53,6 +54,16 @@ EXPOSE 8000
 HEALTHCHECK --interval=5s --timeout=3s --start-period=60s --retries=5 \
   CMD ["python", "-m", "serving.healthcheck", "http://127.0.0.1:8000/readyz"]
 CMD ["edgecloud-edge"]
+
+# The cloud tier on Ray Serve (edgecloud-cloud --engine ray; the image of the Kubernetes RayService's head
+# and worker pods, whose ray start commands KubeRay supplies).
+FROM base AS cloud-ray
+USER root
+RUN pip install '.[ray]'
+USER edgecloud
+ENV EDGECLOUD_CLOUD_HOST=0.0.0.0 EDGECLOUD_CLOUD_PORT=8001
+EXPOSE 8001
+CMD ["edgecloud-cloud", "--engine", "ray", "--replicas", "auto"]
 
 # The load generator (docker compose --profile loadtest): the same code plus plots. It runs as the
 # edgecloud user like the services; the compose file runs it with the host user's uid (EDGECLOUD_UID) so

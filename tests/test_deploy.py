@@ -71,14 +71,16 @@ def test_the_environment_parses_as_the_container_would(name, monkeypatch):
 
 
 def test_dockerfile_targets_and_commands_exist():
-    targets = re.findall(r"^FROM \S+ AS (\w+)", DOCKERFILE, flags=re.M)
-    assert {"base", "cloud", "edge"} <= set(targets)
+    targets = re.findall(r"^FROM \S+ AS ([\w-]+)", DOCKERFILE, flags=re.M)
+    assert {"base", "cloud", "cloud-ray", "edge"} <= set(targets)
     for svc in ("cloud", "edge", "robot", "loadtest"):
         assert COMPOSE["services"][svc]["build"]["target"] in targets
     commands = re.findall(r'^CMD \["(edgecloud-[\w-]+)"', DOCKERFILE, flags=re.M)
     commands += [COMPOSE["services"][s]["command"][0] for s in ("robot", "loadtest")]
-    assert commands == ["edgecloud-cloud", "edgecloud-edge", "edgecloud-loadtest", "edgecloud-robot",
-                        "edgecloud-loadtest"]
+    assert commands == ["edgecloud-cloud", "edgecloud-edge", "edgecloud-cloud", "edgecloud-loadtest",
+                        "edgecloud-robot", "edgecloud-loadtest"]
+    ray_cmd = json.loads(re.search(r"^FROM base AS cloud-ray$.*?^CMD (\[.*?\])$", DOCKERFILE, flags=re.M | re.S)[1])
+    assert ray_cmd[1:3] == ["--engine", "ray"]  # the Ray Serve image runs the same command on Ray
     for cmd in commands:
         module, func = SCRIPTS[cmd].split(":")
         assert callable(getattr(importlib.import_module(module), func))
