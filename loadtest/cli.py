@@ -215,7 +215,51 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --live: day frames, then as many of the new condition")
     d.add_argument("--poll-every", type=_positive(int), default=10,
                    help="with --live: frames between two reads of the online edge's telemetry")
+
+    rs = sub.add_parser("ray-scaling", help="the cloud on Ray Serve: 1 and 2 replicas side by side under hey, "
+                        "and the autoscaler under a load step (needs the ray extra and hey)")
+    rs.add_argument("--replicas", type=_positive(int), nargs="+", default=[1, 2], help="fixed replica counts")
+    rs.add_argument("--rounds", type=_positive(int), default=2, help="alternating rounds per replica count")
+    rs.add_argument("--requests", type=_positive(int), default=300, help="POSTs per round")
+    rs.add_argument("--concurrency", type=_positive(int), default=8, help="hey's connections")
+    rs.add_argument("--max-replicas", type=_positive(int), default=2, help="the autoscaler's most replicas")
+    rs.add_argument("--target-ongoing", type=_positive(float), default=2.0,
+                    help="the autoscaler's ongoing requests per replica")
+    rs.add_argument("--step-s", type=_positive(float), default=40.0, help="length of the load step")
+    rs.add_argument("--idle-s", type=_positive(float), default=30.0, help="idle time after the step")
+    rs.add_argument("--num-cpus", type=_positive(int), default=2, help="CPUs of the local Ray cluster")
+    rs.add_argument("--out", type=Path, default=Path("runs/ray-scaling"), help="folder for the JSON and the plot")
     return p
+
+
+def cmd_ray_scaling(args: argparse.Namespace) -> int:
+    import secrets
+
+    from loadtest.foreign import HeyMissing, hey_available
+    from scenarios.report import write_json
+    from serving.local import free_port
+
+    if not hey_available():
+        raise HeyMissing("hey is not installed (apt-get install hey)")
+    if max(args.replicas) > args.num_cpus or args.max_replicas > args.num_cpus:
+        raise ValueError(f"each replica takes one of the cluster's {args.num_cpus} CPUs: at most {args.num_cpus}")
+    try:
+        from loadtest.ray_scaling import format_scaling, plot_autoscale, ray_scaling
+    except ImportError as exc:
+        raise RuntimeError(f"ray-scaling needs the ray extra (pip install 'edgecloud[ray]'): {exc}") from exc
+    from loadtest.stream import generated_stream
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    frame = args.out / "frame.png"
+    frame.write_bytes(generated_stream(1, seed=5).frames[0].data)
+    res = ray_scaling(frame=frame, token=secrets.token_hex(16), port=free_port(), replicas=tuple(args.replicas),
+                      rounds=args.rounds, requests=args.requests, concurrency=args.concurrency,
+                      max_replicas=args.max_replicas, step_concurrency=args.concurrency, step_s=args.step_s,
+                      idle_s=args.idle_s, num_cpus=args.num_cpus, target_ongoing=args.target_ongoing)
+    print(format_scaling(res))
+    write_json(res, args.out / "ray_scaling.json")
+    print(f"wrote {args.out / 'ray_scaling.json'} and {plot_autoscale(res, args.out / 'autoscale.png')}")
+    return 0
 
 
 def cmd_drift(args: argparse.Namespace) -> int:
@@ -629,6 +673,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_malformed(args)
         if args.command == "drift":
             return cmd_drift(args)
+        if args.command == "ray-scaling":
+            return cmd_ray_scaling(args)
         return cmd_run(args) if args.command == "run" else cmd_throughput(args)
     except (ValueError, RuntimeError, TimeoutError, OSError) as exc:  # TestbedError is a RuntimeError
         print(f"edgecloud-loadtest: error: {exc}", file=sys.stderr)

@@ -55,23 +55,32 @@ def parse_hey_csv(text: str, *, sent: int, wall_s: float) -> dict[str, Any]:
 
 def hey_step(url: str, body: Path, *, content_type: str, requests: int, concurrency: int,
              params: Mapping[str, str] | None = None, timeout_s: float = 30.0,
-             cpu: int | None = None) -> dict[str, Any]:
-    """One ``hey`` run of ``requests`` POSTs of ``body`` at ``concurrency`` connections."""
+             cpu: int | None = None, headers: Mapping[str, str] | None = None,
+             duration_s: float | None = None, keep_csv: bool = False) -> dict[str, Any]:
+    """One ``hey`` run of ``requests`` POSTs of ``body`` at ``concurrency`` connections (or, with
+    ``duration_s``, as many as that time allows: ``failed`` is then unknown and counted 0). With
+    ``keep_csv`` the result keeps hey's CSV (``csv``: a row per response, for a time series)."""
     exe = shutil.which("hey")
     if exe is None:
         raise HeyMissing("hey is not installed (apt-get install hey)")
     target = f"{url}?{urlencode(dict(params))}" if params else url
-    cmd = [exe, "-n", str(max(requests, concurrency)), "-c", str(concurrency), "-m", "POST", "-D", str(body),
-           "-T", content_type, "-t", f"{timeout_s:g}", "-o", "csv", target]
+    amount = ["-z", f"{duration_s:g}s"] if duration_s is not None else ["-n", str(max(requests, concurrency))]
+    extra = [a for k, v in (headers or {}).items() for a in ("-H", f"{k}: {v}")]
+    cmd = [exe, *amount, "-c", str(concurrency), "-m", "POST", "-D", str(body), "-T", content_type, *extra,
+           "-t", f"{timeout_s:g}", "-o", "csv", target]
     if cpu is None and (os.cpu_count() or 1) > 1:
         cpu = (os.cpu_count() or 2) - 1
     if cpu is not None and shutil.which("taskset"):
         cmd = ["taskset", "-c", str(cpu), *cmd]
     sent = (max(requests, concurrency) // concurrency) * concurrency  # hey gives each worker n // c requests
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=timeout_s * 4 + requests)
+    limit = timeout_s * 4 + (duration_s if duration_s is not None else requests)
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=limit)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"hey failed ({proc.returncode}): {proc.stderr.strip()[:300]}")
+    if duration_s is not None:
+        sent = max(len(proc.stdout.splitlines()) - 1, 0)
     out = parse_hey_csv(proc.stdout, sent=sent, wall_s=wall)
-    return out | {"concurrency": concurrency, "client": "hey", "pinned_cpu": cpu}
+    out |= {"concurrency": concurrency, "client": "hey", "pinned_cpu": cpu}
+    return out | {"csv": proc.stdout} if keep_csv else out
