@@ -23,8 +23,6 @@ rate of the same alarm over repeated stationary streams (day frames only, resamp
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -271,20 +269,14 @@ def model_pairs(fast: Any, slow: Any, split: str, start: int, n: int, conditions
 def cached_pairs(path: Path, key: dict[str, Any], make: Callable[[], Pairs]) -> Pairs:
     """The pairs saved at ``path`` if they were made with ``key`` (models, scene, conditions, frames, seed),
     else ``make()``'s, saved there: rerunning the replay with other learner settings renders nothing."""
-    stamp = json.dumps(key, sort_keys=True)
-    if path.exists():
-        try:
-            with np.load(path) as z:
-                if str(z["key"]) == stamp:
-                    return Pairs(np.asarray(z["score"], dtype=float), np.asarray(z["gap"], dtype=float))
-        except (OSError, ValueError, KeyError):
-            pass  # unreadable or another format: made again
-    pairs = make()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, key=np.asarray(stamp), score=pairs.score, gap=pairs.gap)
-    os.replace(tmp, path)
-    return pairs
+    from perception.distill import cached_arrays
+
+    def build() -> dict[str, NDArray[Any]]:
+        p = make()
+        return {"score": p.score, "gap": p.gap}
+
+    z = cached_arrays(path, build, key)
+    return Pairs(np.asarray(z["score"], dtype=float), np.asarray(z["gap"], dtype=float))
 
 
 def measured_costs(fast: Any, slow: Any, repeats: int = 30) -> tuple[float, float]:

@@ -102,7 +102,7 @@ def distillation_set(
     Returns ``x`` (``uint8``, the student's size), ``y_slow`` and ``y_true`` (normalized) and ``condition``.
     Chunks are rendered by ``workers`` processes while this one runs the teacher. With ``parts`` (a folder),
     every finished chunk is kept there, so an interrupted render resumes from the chunks it has; the caller
-    keys the folder to the set's parameters (:func:`_cached_set`).
+    keys the folder to the set's parameters (:func:`cached_arrays`).
     """
     sizes = ((teacher_pre.height, teacher_pre.width), (student_pre.height, student_pre.width))
     bounds = []
@@ -140,18 +140,22 @@ def distillation_set(
     return {k: np.concatenate([chunks[b][k] for b, _ in bounds]) for k in keys}
 
 
-def _cached_set(path: Path, build: Callable[[], dict[str, NDArray[Any]]], meta: dict[str, Any], *,
+def cached_arrays(path: Path, build: Callable[[], dict[str, NDArray[Any]]], meta: dict[str, Any], *,
                 resumable: bool = False) -> dict[str, Any]:
-    """``build()``, kept in ``path`` with ``meta`` and reused while ``meta`` is the same.
+    """``build()``, kept in ``path`` with ``meta`` and reused while ``meta`` is the same (a file that cannot be
+    read as such a cache is built again).
 
     With ``resumable``, ``build`` may keep partial work in :func:`_parts_dir` ``(path)``: the folder is
     emptied when its ``meta`` differs, and removed once the whole set is written.
     """
     meta = json.loads(json.dumps(meta))  # tuples become lists, as they come back from the file
     if path.is_file():
-        with np.load(path, allow_pickle=False) as z:
-            if json.loads(str(z["meta"])) == meta:
-                return {k: z[k] for k in z.files if k != "meta"}
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if json.loads(str(z["meta"])) == meta:
+                    return {k: z[k] for k in z.files if k != "meta"}
+        except (OSError, ValueError, KeyError):
+            pass  # unreadable, or not one of these caches: built again
     parts = _parts_dir(path)
     if resumable:
         stamp = parts / "meta.json"
@@ -233,11 +237,11 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
     t0 = time.perf_counter()
     meta = {"teacher": str(teacher_path), "teacher_pre": teacher_pre.to_dict(), "pre": pre.to_dict(), "seed": cfg.seed,
             "scene": default_scene()}
-    train = _cached_set(out / "data_train.npz", lambda: distillation_set(
+    train = cached_arrays(out / "data_train.npz", lambda: distillation_set(
         teacher, teacher_pre, pre, "train", cfg.train_start, cfg.n_train, seed=cfg.seed, workers=cfg.workers,
         desc="render train", quiet=quiet, parts=_parts_dir(out / "data_train.npz")),
         meta | {"split": "train", "start": cfg.train_start, "n": cfg.n_train}, resumable=True)
-    val = _cached_set(out / "data_val.npz", lambda: distillation_set(
+    val = cached_arrays(out / "data_val.npz", lambda: distillation_set(
         teacher, teacher_pre, pre, "calibration", cfg.val_start, cfg.n_val, seed=cfg.seed, workers=cfg.workers,
         desc="render val", quiet=quiet, parts=_parts_dir(out / "data_val.npz")),
         meta | {"split": "calibration", "start": cfg.val_start, "n": cfg.n_val}, resumable=True)

@@ -58,7 +58,7 @@ def _render(split: str, n: int, seed: int, pre: Preprocessor, label: str, quiet:
             cache: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Render a split and resize it once: uint8 frames at the model's size, and the targets; with ``cache``,
     kept in that file for a resumed run (reused only for the same split, size, seed and scene)."""
-    from perception.distill import _cached_set
+    from perception.distill import cached_arrays
     from perception.scenes import default_scene
 
     def build() -> dict[str, np.ndarray]:
@@ -75,7 +75,7 @@ def _render(split: str, n: int, seed: int, pre: Preprocessor, label: str, quiet:
         data = build()
     else:
         meta = {"split": split, "n": n, "seed": seed, "size": [pre.height, pre.width], "scene": default_scene()}
-        data = _cached_set(cache, build, meta)
+        data = cached_arrays(cache, build, meta)
     return data["x"], data["y"]
 
 
