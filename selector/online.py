@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from selector.errors import CalibrationError, ConfigError
-from selector.estimators import RESIDUAL_FLOOR, GapTable, _pava
+from selector.estimators import RESIDUAL_FLOOR, GapTable, _pava, log_ratio_residuals
 from selector.features import Scores
 
 __all__ = ["CusumDetector", "OnlineGap", "OnlineGapTable"]
@@ -350,7 +350,7 @@ class CusumDetector:
         self._ref, self._ref_of = r, of
 
     def residual(self, gap: float, predicted: float) -> float:
-        return math.log((max(float(gap), 0.0) + self.floor) / (max(float(predicted), 0.0) + self.floor))
+        return float(log_ratio_residuals(gap, predicted, self.floor))
 
     def observe(self, gap: float, predicted: float, *, now: float | None = None) -> bool:
         """One realized gap and its prediction; returns whether the alarm fired on this sample."""
