@@ -11,7 +11,7 @@ export CONTAINERS_CONF ?= $(CURDIR)/deploy/containers.conf
 # Extra arguments of edgecloud-train for `make models` (for example --slow-from perception/assets).
 TRAIN_ARGS ?=
 
-.PHONY: install demo models linreg taxinet rover test compose-test images lint clean
+.PHONY: install demo models linreg taxinet rover test fleet-test compose-test images lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -47,7 +47,11 @@ rover: install
 
 ## test: lint and type-check, then the default test suite (everything but the container stack)
 test: lint
-	$(BIN)/python -m pytest -m 'not compose' $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m 'not compose and not fleet' $(PYTEST_ARGS)
+
+## fleet-test: 20 robots, two linked Zenoh routers, two edges, a Ray Serve cloud of two replicas, and three faults
+fleet-test: install
+	$(BIN)/python -m pytest -m fleet -p no:cacheprovider tests/loadtest/test_fleet.py $(PYTEST_ARGS)
 
 ## images: the base image (debootstrap) and the four images, built with podman and this host's pip config
 images: install

@@ -11,7 +11,9 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import secrets
+import socket
 import time
 from collections import deque
 from collections.abc import AsyncIterator
@@ -22,7 +24,7 @@ from fastapi import Depends, FastAPI, Request
 from fastapi.responses import Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from cloud_server.settings import CloudSettings
 from perception.preprocess import decode_image
@@ -64,6 +66,7 @@ class CloudInferResponse(BaseModel):
     theta_deg: float
     normalized: Normalized
     timings: CloudTimings
+    replica: str = Field(description="the process that answered (host-pid; one per Ray Serve replica)")
 
 
 class _Metrics:
@@ -99,6 +102,7 @@ def _bearer(settings: CloudSettings):  # noqa: ANN202 - a FastAPI dependency fac
 def create_app(settings: CloudSettings, *, predictor: Any = None) -> FastAPI:
     """The cloud app. ``predictor`` (a :class:`perception.predictor.Predictor`) replaces the shipped model."""
     metrics = _Metrics()
+    replica = f"{socket.gethostname()}-{os.getpid()}"
     state: dict[str, Any] = {"ready": False, "latencies": deque(maxlen=2048)}
 
     @contextlib.asynccontextmanager
@@ -170,7 +174,7 @@ def create_app(settings: CloudSettings, *, predictor: Any = None) -> FastAPI:
         return CloudInferResponse(
             d_m=d * D_NORM, theta_deg=th * THETA_NORM, normalized=Normalized(d=d, theta=th),
             timings=CloudTimings(decode_ms=1e3 * (t1 - t0), queue_ms=res.queue_ms, inference_ms=res.inference_ms,
-                                 total_ms=total, batch_size=res.batch_size))
+                                 total_ms=total, batch_size=res.batch_size), replica=replica)
 
     @app.get("/healthz")
     async def healthz() -> dict[str, str]:

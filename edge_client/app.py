@@ -303,6 +303,8 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
                        "admission_wait_s": settings.admission_wait_s}
         if state.get("bridge") is not None:
             out["zenoh"] = state["bridge"].telemetry()
+            if (fleet := state["bridge"].fleet()) is not None:
+                out["fleet"] = fleet
         return out
 
     @app.get("/metrics")

@@ -31,6 +31,7 @@ class CloudPrediction:
     normalized: tuple[float, float]
     server_timings: dict[str, Any]
     round_trip_s: float
+    replica: str | None = None
 
 
 class CloudClient:
@@ -72,6 +73,7 @@ class CloudClient:
             body = r.json()
             n = body["normalized"]
             return CloudPrediction(float(body["d_m"]), float(body["theta_deg"]), (float(n["d"]), float(n["theta"])),
-                                   dict(body.get("timings") or {}), rtt)
+                                   dict(body.get("timings") or {}), rtt,
+                                   None if body.get("replica") is None else str(body["replica"]))
         except (ValueError, KeyError, TypeError) as exc:
             raise CloudError("bad_body", f"unreadable answer ({type(exc).__name__})") from None

@@ -58,6 +58,7 @@ class FastPrediction(Prediction):
 
 class SlowPrediction(Prediction):
     server_timings: dict[str, Any] = Field(default_factory=dict, description="the cloud's own stage timings")
+    replica: str | None = Field(default=None, description="the cloud process (Ray Serve replica) that answered")
 
 
 class DecisionRecord(BaseModel):

@@ -306,7 +306,7 @@ class EdgeService:
             else:
                 self.stats.slow_ok += 1
                 slow = SlowPrediction(d_m=cp.d_m, theta_deg=cp.theta_deg, normalized=_normalized(cp.normalized),
-                                      server_timings=cp.server_timings)
+                                      server_timings=cp.server_timings, replica=cp.replica)
                 cloud_ms = 1e3 * cp.round_trip_s
                 if self.learner is not None:
                     self.learner.observe(self.learner.feature(fp.vector, fp.scores or None),

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import socket
 from pathlib import Path
 from typing import Literal
 
@@ -80,6 +82,11 @@ class EdgeSettings(ServiceSettings):
     admin_token: SecretStr | None = Field(None, description="bearer token of the admin endpoints (reset the "
                                           "learned table); without one they are refused")
 
+    name: str | None = Field(None, description="this edge's name in its fleet group and in its answers "
+                             "(default: host-pid)")
+    fleet_group: str | None = Field(None, description="share the robots with the other live edges of this group "
+                                    "(Zenoh liveliness; each robot answered by one edge, edge_client.fleet)")
+
     batch_max_size: int = Field(8, ge=1, le=256, description="largest micro-batch of the fast tier (1: no "
                                 "batching, one frame per forward pass)")
     batch_max_wait_ms: float = Field(0.0, ge=0, le=1000, description="longest wait to fill a batch; 0 batches "
@@ -98,3 +105,15 @@ class EdgeSettings(ServiceSettings):
             raise ValueError("lam must be finite")
         return v
 
+
+    @field_validator("name", "fleet_group")
+    @classmethod
+    def _key_chunk(cls, v: str | None) -> str | None:
+        if v is not None and (not v or any(c in v for c in "/*$?# ")):
+            raise ValueError("must be a non-empty Zenoh key chunk: no '/', '*', '$', '?', '#' or space")
+        return v
+
+    @property
+    def edge_name(self) -> str:
+        """:attr:`name`, or host-pid (unique per process on a host, and per pod on Kubernetes)."""
+        return self.name or f"{socket.gethostname()}-{os.getpid()}"

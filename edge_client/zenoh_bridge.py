@@ -7,6 +7,10 @@ than a growing queue. One worker per robot takes the slot, runs the same :class:
 and publishes the same JSON on ``edgecloud/<robot>/results`` (with the frame's header as attachment);
 telemetry goes out every ``telemetry_period_s`` on ``edgecloud/<robot>/telemetry`` and
 ``edgecloud/edge/telemetry``.
+
+With ``fleet_group`` set, the edge shares the robots with the other live edges of its group
+(:mod:`edge_client.fleet`): it answers only the robots it owns, and drops the others' frames unread. Every
+answer names the edge that made it (``frame.edge``).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from edge_client.fleet import Membership
 from edge_client.schema import Overrides
 from edge_client.service import EdgeService
 from edge_client.settings import EdgeSettings
@@ -64,6 +69,10 @@ class ZenohBridge:
         self._publishers: dict[str, Any] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._telemetry: asyncio.Task[None] | None = None
+        self.membership: Membership | None = None
+        self.name = settings.edge_name
+        #: frames of robots that another edge of the fleet group owns (dropped unread)
+        self.not_owned = 0
 
     async def start(self) -> None:
         import zenoh
@@ -71,10 +80,15 @@ class ZenohBridge:
         self._loop = asyncio.get_running_loop()
         self._session = await asyncio.to_thread(zenoh.open, make_config(self.settings.zenoh))
         self._subscriber = self._session.declare_subscriber(frames_key("*"), self._on_sample)
+        if self.settings.fleet_group:  # subscribed first: the robots handed over on joining are answered at once
+            self.membership = Membership(self._session, self.settings.fleet_group, self.name)
+            self.membership.start()
         self._telemetry = asyncio.create_task(self._telemetry_loop(), name="zenoh-telemetry")
         log.info("zenoh bridge subscribed to %s", frames_key("*"))
 
     async def stop(self) -> None:
+        if self.membership is not None:  # leave first: the group takes this edge's robots while it drains
+            self.membership.stop()
         tasks = [t for t in [self._telemetry, *(s.worker for s in self._slots.values())] if t is not None]
         for t in tasks:
             t.cancel()
@@ -93,6 +107,10 @@ class ZenohBridge:
     def _on_sample(self, sample: Any) -> None:
         try:
             robot = robot_from_key(str(sample.key_expr))
+            membership = self.membership
+            if membership is not None and not membership.owns(robot):
+                self.not_owned += 1
+                return
             payload = sample.payload.to_bytes()
             att = sample.attachment
             header = FrameHeader.decode(att.to_bytes() if att is not None else None)
@@ -129,7 +147,7 @@ class ZenohBridge:
             if item is None:
                 continue
             payload, header, received_ts = item
-            frame: dict[str, Any] = {"robot": robot, "received_ts": received_ts,
+            frame: dict[str, Any] = {"robot": robot, "edge": self.name, "received_ts": received_ts,
                                      "frame_id": header.frame_id if header else None,
                                      "capture_ts": header.capture_ts if header else None}
             try:
@@ -153,8 +171,15 @@ class ZenohBridge:
                 json.dumps(body, allow_nan=False), attachment=header.encode() if header else None)
 
     def telemetry(self) -> dict[str, Any]:
+        """Per robot: frames received, processed, dropped (replaced in the slot) and answered with an error."""
         return {r: {"received": s.received, "processed": s.processed, "dropped": s.dropped, "errors": s.errors}
                 for r, s in self._slots.items()}
+
+    def fleet(self) -> dict[str, Any] | None:
+        """The fleet group as this edge sees it, and the frames it left to the others (``None``: no group)."""
+        if self.membership is None:
+            return None
+        return self.membership.telemetry() | {"not_owned": self.not_owned}
 
     async def _telemetry_loop(self) -> None:
         while True:
@@ -163,7 +188,10 @@ class ZenohBridge:
             per_robot = self.telemetry()
             for robot, stats in per_robot.items():
                 self._publisher(telemetry_key(robot)).put(json.dumps(base | {"robot": robot, "frames": stats}))
-            self._publisher(EDGE_TELEMETRY).put(json.dumps(base | {"robots": per_robot}))
+            edge = base | {"edge": self.name, "robots": per_robot}
+            if (fleet := self.fleet()) is not None:
+                edge["fleet"] = fleet
+            self._publisher(EDGE_TELEMETRY).put(json.dumps(edge))
 
 
 def _overrides(header: FrameHeader | None) -> Overrides:

@@ -5,6 +5,7 @@
         --mode open --rate 20 --frames 1000 --out runs/lt
     edgecloud-loadtest throughput --rates 10 20 40 80
     edgecloud-loadtest drift --new night             # static vs online vs fresh selectors across a change
+    edgecloud-loadtest fleet                         # 20 robots, 2 routers, 2 edges, 2 Ray replicas, faults
 
 ``run`` renders a held-out stream with ground truth, sends every frame once to the cloud (the slow
 reference, for Lemma 1's loss and the oracle's replay), then replays the same stream through the edge once
@@ -229,7 +230,38 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--idle-s", type=_positive(float), default=30.0, help="idle time after the step")
     rs.add_argument("--num-cpus", type=_positive(int), default=2, help="CPUs of the local Ray cluster")
     rs.add_argument("--out", type=Path, default=Path("runs/ray-scaling"), help="folder for the JSON and the plot")
+
+    fl = sub.add_parser("fleet", help="robots and edges on two linked Zenoh routers, the cloud on Ray Serve; a "
+                        "replica killed, the router link cut, an edge restarted (needs the ray extra)",
+                        description="Robots stream over Zenoh through two linked routers to a fleet group of "
+                        "edges calling a replicated cloud; prints the per-robot table. Exit status 1 if a frame "
+                        "was answered with an error.")
+    fl.add_argument("--robots", type=_positive(int), default=20, help="simulated robots, one Zenoh session each")
+    fl.add_argument("--rate", type=_positive(float), default=1.0, help="frames/s per robot (Poisson)")
+    fl.add_argument("--duration", type=_positive(float), default=60.0, help="seconds of streaming")
+    fl.add_argument("--edges", type=_positive(int), default=2, help="edges in the fleet group")
+    fl.add_argument("--replicas", type=_positive(int), default=2, help="cloud replicas on Ray Serve")
+    fl.add_argument("--slow-every", type=int, default=2,
+                    help="every n-th robot asks for the slow model on every frame (0: none)")
+    fl.add_argument("--no-faults", dest="faults", action="store_false", help="stream without the three faults")
+    fl.add_argument("--out", type=Path, default=Path("runs/fleet"), help="folder for the report, CSV and logs")
     return p
+
+
+def cmd_fleet(args: argparse.Namespace) -> int:
+    from loadtest.fleet import FleetConfig, format_fleet, run_fleet
+    from loadtest.stream import generated_stream
+
+    cfg = FleetConfig(robots=args.robots, rate=args.rate, duration_s=args.duration, edges=args.edges,
+                      replicas=args.replicas, slow_every=args.slow_every, faults=args.faults)
+    try:
+        import ray  # noqa: F401
+    except ImportError as exc:
+        raise RuntimeError(f"fleet needs the ray extra (pip install 'edgecloud[ray]'): {exc}") from exc
+    report = run_fleet(cfg, args.out, generated_stream(cfg.frames, source="trajectory", seed=3).frames)
+    print(format_fleet(report))
+    print(f"\nwrote {args.out}/report.json, requests.csv and logs/")
+    return 0 if report["totals"]["failed"] == 0 else 1
 
 
 def cmd_ray_scaling(args: argparse.Namespace) -> int:
@@ -675,6 +707,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_drift(args)
         if args.command == "ray-scaling":
             return cmd_ray_scaling(args)
+        if args.command == "fleet":
+            return cmd_fleet(args)
         return cmd_run(args) if args.command == "run" else cmd_throughput(args)
     except (ValueError, RuntimeError, TimeoutError, OSError) as exc:  # TestbedError is a RuntimeError
         print(f"edgecloud-loadtest: error: {exc}", file=sys.stderr)

@@ -122,6 +122,8 @@ class Record:
     fast_ms: float | None = None
     cloud_ms: float | None = None
     resent: int = 0  # sent again after the pooled connection closed under it (serving.http)
+    edge: str | None = None  # the edge that answered (Zenoh frames of a fleet)
+    replica: str | None = None  # the cloud replica that answered, when the cloud was called
 
     @property
     def ok(self) -> bool:
@@ -170,6 +172,8 @@ def parse_answer(rec: Record, body: Mapping[str, Any]) -> None:
     rec.edge_total_ms = lat.get("total_ms")
     rec.fast_ms = lat.get("fast_ms")
     rec.cloud_ms = lat.get("cloud_ms")
+    rec.edge = (body.get("frame") or {}).get("edge")
+    rec.replica = (body.get("slow") or {}).get("replica")
 
 
 @dataclass

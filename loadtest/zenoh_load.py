@@ -28,8 +28,11 @@ UNANSWERED = "no answer: replaced by a newer frame in the edge's one-frame slot,
 
 
 async def run_zenoh_load(session: Any, robot: str, frames: Sequence[Frame], load: Load, *, run: str = "zenoh",
-                         params: Mapping[str, str] | None = None, answer_timeout: float = 10.0) -> list[Record]:
-    """Publish ``frames`` under ``load`` on ``robot``'s frame key through ``session``; one record per frame."""
+                         params: Mapping[str, str] | None = None, answer_timeout: float = 10.0,
+                         t0: float | None = None) -> list[Record]:
+    """Publish ``frames`` under ``load`` on ``robot``'s frame key through ``session``; one record per frame.
+    Times are counted from ``t0`` (``time.perf_counter()``; default: now), so that several robots driven
+    at once share one clock."""
     if not frames:
         raise ValueError("no frames to send")
     p = dict(params or {})
@@ -54,14 +57,14 @@ async def run_zenoh_load(session: Any, robot: str, frames: Sequence[Frame], load
 
     sub = session.declare_subscriber(results_key(robot), on_result)
     pub = session.declare_publisher(frames_key(robot))
-    t0 = time.perf_counter()
+    start = time.perf_counter() if t0 is None else t0
 
     def send(seq: int, scheduled: float) -> asyncio.Future[tuple[dict[str, Any], float]]:
         f = frames[seq % len(frames)]
         fut: asyncio.Future[tuple[dict[str, Any], float]] = loop.create_future()
         pending[seq] = fut
         sent = time.perf_counter()
-        records[seq] = Record(run, seq, f.index, scheduled, sent - t0, math.nan, 0)
+        records[seq] = Record(run, seq, f.index, scheduled, sent - start, math.nan, 0)
         header = FrameHeader(seq, time.time(), p.get("policy"), p.get("estimator"), lam)
         pub.put(f.data, attachment=header.encode())
         return fut
@@ -72,7 +75,7 @@ async def run_zenoh_load(session: Any, robot: str, frames: Sequence[Frame], load
             rec.error = UNANSWERED
             return
         body, at = result
-        rec.latency_s = at - t0 - rec.sent_s
+        rec.latency_s = at - start - rec.sent_s
         if "error" in body:
             rec.status = int(body["error"].get("status", 500))
             rec.error = str(body["error"].get("message"))[:300]
@@ -90,7 +93,7 @@ async def run_zenoh_load(session: Any, robot: str, frames: Sequence[Frame], load
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(asyncio.shield(fut), answer_timeout)
 
-        await drive(load, t0, one)
+        await drive(load, start, one)
         if futures:
             await asyncio.wait([f for _, f in futures], timeout=answer_timeout)
         for seq, fut in futures:
