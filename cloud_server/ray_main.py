@@ -16,14 +16,21 @@ log = logging.getLogger(__name__)
 APP_NAME = "cloud"
 
 
+#: the object store of a local cluster (Ray's floor is 75 MB; compose gives the container 1 GB of /dev/shm)
+LOCAL_OBJECT_STORE_BYTES = 256 * 1024 * 1024
+
+
 def start_ray(*, num_cpus: int | None = None, address: str | None = None) -> None:
-    """Join the cluster at ``address``, or start a local one whose processes talk over loopback only."""
+    """Join the cluster at ``address``, or start a local one whose processes talk over loopback only. A local
+    cluster's object store is kept small (``LOCAL_OBJECT_STORE_BYTES``): frames and answers travel in the
+    requests, not as objects, and a container's /dev/shm is small."""
     import ray
 
     if address:
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1",
+                 object_store_memory=LOCAL_OBJECT_STORE_BYTES)
 
 
 def run_on_ray(settings: Any, *, replicas: int | None, min_replicas: int = 1, max_replicas: int = 4,

@@ -42,7 +42,7 @@ __all__ = ["ROOT", "TARGETS", "Compose", "HealthPump", "ImageBuild", "build_base
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "deploy" / "containers.conf"
 BASE_IMAGE = "localhost/edgecloud-base:bookworm"
-TARGETS = ("zenoh", "cloud", "edge", "loadtest")
+TARGETS = ("zenoh", "cloud", "cloud-ray", "edge", "loadtest")
 TOOLS = ("podman", "docker-compose", "debootstrap", "runc")
 
 

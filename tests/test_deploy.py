@@ -29,6 +29,27 @@ def test_services_and_profiles():
     assert services["loadtest"]["depends_on"]["edge"]["condition"] == "service_healthy"
     assert services["edge"]["depends_on"]["cloud"]["condition"] == "service_healthy"
     assert services["robot"]["depends_on"]["edge"]["condition"] == "service_healthy"
+    assert services["cloud-ray"]["profiles"] == ["ray"]
+
+
+def test_the_ray_profile_runs_the_cloud_on_ray_serve_with_the_plain_clouds_settings(monkeypatch):
+    from cloud_server.__main__ import main
+
+    svc, plain = COMPOSE["services"]["cloud-ray"], COMPOSE["services"]["cloud"]
+    assert svc["build"]["target"] == "cloud-ray" and svc["image"].endswith("-cloud-ray:${EDGECLOUD_IMAGE_TAG:-latest}")
+    assert svc["environment"]["EDGECLOUD_CLOUD_TOKEN"] == plain["environment"]["EDGECLOUD_CLOUD_TOKEN"]
+    assert svc["healthcheck"]["test"] == plain["healthcheck"]["test"]  # the same port inside the container
+    assert svc["ports"] == ["8002:8001"] and "shm_size" in svc
+    argv = [re.sub(r"\$\{\w+:-(.*)\}", r"\1", word) for word in svc["command"]]
+    assert argv[:5] == ["edgecloud-cloud", "--engine", "ray", "--replicas", "2"]
+    # the command line parses (--help exits 0 after parsing the rest), and every variable is a settings field
+    with pytest.raises(SystemExit) as exc:
+        main([*argv[1:], "--help"])
+    assert exc.value.code == 0
+    for key in svc["environment"]:
+        assert key[len("EDGECLOUD_CLOUD_"):].lower() in CloudSettings.model_fields, key
+    edge_url = COMPOSE["services"]["edge"]["environment"]["EDGECLOUD_EDGE_CLOUD_URL"]
+    assert edge_url == "${EDGECLOUD_EDGE_CLOUD_URL:-http://cloud:8001}"  # set it to http://cloud-ray:8001
 
 
 @pytest.mark.parametrize("name", ["cloud", "edge"])

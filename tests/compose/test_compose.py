@@ -38,6 +38,7 @@ pytestmark = pytest.mark.compose
 
 EDGE = "http://127.0.0.1:8000"
 CLOUD = "http://127.0.0.1:8001"
+CLOUD_RAY = "http://127.0.0.1:8002"
 
 
 def _skip_reason() -> str | None:
@@ -89,7 +90,7 @@ def test_the_compose_stack_end_to_end(tmp_path):
     steps = Steps()
     with steps("base image (debootstrap, podman import; skipped when present)"):
         build_base()
-    with steps("images: zenoh, cloud, edge, loadtest"):
+    with steps("images: zenoh, cloud, cloud-ray, edge, loadtest"):
         builds = build_images()
     steps.notes.append(f"  {BASE_IMAGE}: {image_size_mb(BASE_IMAGE):.0f} MB")
     steps.notes += [f"  {b.image}: built in {b.seconds:.0f} s, {b.size_mb:.0f} MB" for b in builds]
@@ -109,7 +110,7 @@ def test_the_compose_stack_end_to_end(tmp_path):
             raise
         finally:
             with steps("docker-compose down"):
-                compose("down", "--remove-orphans", "--timeout", "10", check=False)
+                compose("--profile", "ray", "down", "--remove-orphans", "--timeout", "10", check=False)
             left = subprocess.run(["podman", "ps", "-aq", "--filter", "label=com.docker.compose.project=edgecloud"],
                                   env=podman_env(), capture_output=True, text=True).stdout.split()
             if left:
@@ -160,6 +161,36 @@ def _run_stack(compose: Compose, steps: Steps, frame: bytes, runs: Path) -> None
         assert (runs / "loadtest" / "cost_vs_loss.png").stat().st_uid == 10001  # written by the non-root user
 
     _kill_the_cloud_mid_stream(compose, steps, frame)
+    _the_ray_profile(compose, steps, frame)
+
+
+def _the_ray_profile(compose: Compose, steps: Steps, frame: bytes) -> None:
+    """The cloud on Ray Serve (profile ray): two replicas answer on the published port with the plain cloud's
+    API, and the edge, pointed at it, offloads to both."""
+    token = compose.env["EDGECLOUD_CLOUD_TOKEN"]
+    with steps("ray profile: docker-compose up -d cloud-ray, until healthy"):
+        compose("--profile", "ray", "up", "-d", "--no-build", "cloud-ray")
+        compose.wait_healthy("cloud-ray", timeout=400)
+    with httpx.Client(timeout=30) as client, steps("24 frames to cloud-ray's published port"):
+        replicas = set()
+        for _ in range(24):
+            r = client.post(f"{CLOUD_RAY}/v1/infer", content=frame,
+                            headers={"content-type": "image/png", "authorization": f"Bearer {token}"})
+            assert r.status_code == 200 and r.json()["model"] == "slow", r.text[:300]
+            replicas.add(r.json()["replica"])
+        r = client.post(f"{CLOUD_RAY}/v1/infer", content=frame, headers={"content-type": "image/png"})
+        assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
+    assert len(replicas) == 2, replicas  # the profile's two replicas both serve
+    ray_compose = Compose(compose.docker_host, {**compose.env, "EDGECLOUD_EDGE_CLOUD_URL": "http://cloud-ray:8001"})
+    with steps("the edge recreated with EDGECLOUD_EDGE_CLOUD_URL=http://cloud-ray:8001, until healthy"):
+        ray_compose("--profile", "ray", "up", "-d", "--no-build", "--no-deps", "edge")
+        ray_compose.wait_healthy("edge", timeout=300)
+    with httpx.Client(timeout=30) as client, steps("20 frames with policy=slow through the edge to Ray Serve"):
+        answers = [_infer(client, frame, policy="slow") for _ in range(20)]
+    assert all(a["model"] == "slow" and not a["degraded"] for a in answers), [a["degraded_reason"] for a in answers]
+    served = {a["slow"]["replica"] for a in answers}
+    assert served <= replicas and len(served) == 2, (served, replicas)
+    steps.notes.append(f"  ray profile: replicas {sorted(replicas)} answered directly and through the edge")
 
 
 def _kill_the_cloud_mid_stream(compose: Compose, steps: Steps, frame: bytes) -> None:
