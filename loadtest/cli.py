@@ -229,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--step-s", type=_positive(float), default=40.0, help="length of the load step")
     rs.add_argument("--idle-s", type=_positive(float), default=30.0, help="idle time after the step")
     rs.add_argument("--num-cpus", type=_positive(int), default=2, help="CPUs of the local Ray cluster")
+    rs.add_argument("--pinning", choices=("off", "on", "both"), default="both",
+                    help="fixed replicas free on every core (off), each pinned to one CPU as a CPU limit of 1 "
+                         "would hold it (on), or both side by side")
     rs.add_argument("--out", type=Path, default=Path("runs/ray-scaling"), help="folder for the JSON and the plot")
 
     fl = sub.add_parser("fleet", help="robots and edges on two linked Zenoh routers, the cloud on Ray Serve; a "
@@ -287,7 +290,8 @@ def cmd_ray_scaling(args: argparse.Namespace) -> int:
     res = ray_scaling(frame=frame, token=secrets.token_hex(16), port=free_port(), replicas=tuple(args.replicas),
                       rounds=args.rounds, requests=args.requests, concurrency=args.concurrency,
                       max_replicas=args.max_replicas, step_concurrency=args.concurrency, step_s=args.step_s,
-                      idle_s=args.idle_s, num_cpus=args.num_cpus, target_ongoing=args.target_ongoing)
+                      idle_s=args.idle_s, num_cpus=args.num_cpus, target_ongoing=args.target_ongoing,
+                      pinning={"off": (False,), "on": (True,), "both": (False, True)}[args.pinning])
     print(format_scaling(res))
     write_json(res, args.out / "ray_scaling.json")
     print(f"wrote {args.out / 'ray_scaling.json'} and {plot_autoscale(res, args.out / 'autoscale.png')}")

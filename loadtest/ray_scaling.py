@@ -4,8 +4,9 @@ One local Ray cluster (started here, on loopback) serves the cloud app (:mod:`cl
 ``hey`` (a client we did not write) drives it with POSTs of one rendered frame:
 
 * **fixed replicas**: the same application redeployed with each number of replicas (1 torch thread
-  each), measured in alternating rounds so that drift in the machine's load hits every setting alike;
-  goodput, p50 and p99 per setting, and the ratio of each to 1 replica;
+  each), free to use every core or each pinned to one CPU (``pin_cpus``, as a CPU limit of 1 would hold a
+  pod), measured in alternating rounds so that drift in the machine's load hits every setting alike;
+  goodput, p50 and p99 per setting, and the ratio of each to 1 replica with the same pinning;
 * **a load step**: the application with autoscaling (1 to ``max_replicas``), idle, then ``hey`` at
   ``step_concurrency`` connections for ``step_s`` seconds, then idle again; the running replicas are read
   from ``serve.status()`` every ``poll_s`` seconds, and the answered requests per second from hey's CSV.
@@ -24,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["format_scaling", "plot_autoscale", "ray_scaling", "running_replicas"]
+__all__ = ["format_scaling", "plot_autoscale", "ray_scaling", "running_replicas", "setting_key"]
 
 APP = "cloud"
 
@@ -56,7 +57,7 @@ def _wait_running(n: int, timeout: float = 180.0) -> None:
 def ray_scaling(*, frame: Path, token: str, port: int, replicas: tuple[int, ...] = (1, 2), rounds: int = 2,
                 requests: int = 300, concurrency: int = 8, max_replicas: int = 2, step_concurrency: int = 8,
                 step_s: float = 40.0, idle_s: float = 30.0, poll_s: float = 0.5, num_cpus: int = 2,
-                target_ongoing: float = 2.0) -> dict[str, Any]:
+                target_ongoing: float = 2.0, pinning: tuple[bool, ...] = (False, True)) -> dict[str, Any]:
     """The experiment of the module docstring; the Ray cluster is started and stopped here."""
     import os
 
@@ -79,19 +80,21 @@ def ray_scaling(*, frame: Path, token: str, port: int, replicas: tuple[int, ...]
     try:
         serve.start(http_options={"host": "127.0.0.1", "port": port})
         out["ray_start_s"] = time.perf_counter() - t0
-        fixed: dict[int, list[dict[str, Any]]] = {n: [] for n in replicas}
+        settings = [(n, pin) for pin in pinning for n in replicas]
+        fixed: dict[tuple[int, bool], list[dict[str, Any]]] = {k: [] for k in settings}
         for _ in range(rounds):
-            for n in replicas:
-                serve.run(build_app(replicas=n, threads=1), name=APP, route_prefix="/")
+            for n, pin in settings:
+                serve.run(build_app(replicas=n, threads=1, pin_cpus=pin), name=APP, route_prefix="/")
                 _wait_running(n)
                 with httpx.Client(timeout=30) as c:  # warm every replica's connection pool and model
                     for _ in range(4 * n):
                         c.post(url, content=body, headers={"content-type": "image/png", **auth}).raise_for_status()
-                fixed[n].append(hey_step(url, frame, content_type="image/png", requests=requests,
-                                         concurrency=concurrency, headers=auth))
-        out["fixed"] = {str(n): _merge(rows) for n, rows in fixed.items()}
-        base = out["fixed"][str(replicas[0])]["goodput_rps"]
-        for row in out["fixed"].values():
+                fixed[(n, pin)].append(hey_step(url, frame, content_type="image/png", requests=requests,
+                                                concurrency=concurrency, headers=auth))
+        out["fixed"] = {setting_key(n, pin): _merge(rows) | {"replicas": n, "pinned": pin}
+                        for (n, pin), rows in fixed.items()}
+        for row in out["fixed"].values():  # against the first replica count with the same pinning
+            base = out["fixed"][setting_key(replicas[0], row["pinned"])]["goodput_rps"]
             row["ratio_to_first"] = row["goodput_rps"] / base if base else None
         out["autoscale"] = _load_step(serve, build_app, url, frame, auth, max_replicas=max_replicas,
                                       concurrency=step_concurrency, step_s=step_s, idle_s=idle_s, poll_s=poll_s,
@@ -101,6 +104,10 @@ def ray_scaling(*, frame: Path, token: str, port: int, replicas: tuple[int, ...]
         ray.shutdown()
     out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def setting_key(replicas: int, pinned: bool) -> str:
+    return f"{replicas}{' pinned' if pinned else ''}"
 
 
 def _merge(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -165,10 +172,12 @@ def format_scaling(res: dict[str, Any]) -> str:
     lines = [f"Ray Serve on a local cluster of {res['num_cpus']} CPUs (started in {res['ray_start_s']:.0f} s); hey "
              f"at {res['concurrency']} connections, {res['requests_per_step']} POSTs of a "
              f"{res['frame_bytes'] / 1e3:.0f} kB PNG per round, 1 torch thread per replica",
-             f"{'replicas':>8} {'rounds':>6} {'goodput/s':>9} {'x 1st':>6} {'p50 ms':>7} {'p99 ms':>7} "
-             f"{'failed':>6} {'non-200':>7}"]
-    for n, r in res["fixed"].items():
-        lines.append(f"{n:>8} {r['rounds']:>6} {r['goodput_rps']:>9.1f} {na(r['ratio_to_first'], '.2f'):>6} "
+             f"{'replicas':>8} {'pinned':>6} {'rounds':>6} {'goodput/s':>9} {'x 1st':>6} {'p50 ms':>7} "
+             f"{'p99 ms':>7} {'failed':>6} {'non-200':>7}"]
+    for r in res["fixed"].values():
+        pinned = "yes" if r["pinned"] else "no"
+        lines.append(f"{r['replicas']:>8} {pinned:>6} {r['rounds']:>6} {r['goodput_rps']:>9.1f} "
+                     f"{na(r['ratio_to_first'], '.2f'):>6} "
                      f"{r['latency_ms_p50']:>7.0f} {r['latency_ms_p99']:>7.0f} {r['failed']:>6} "
                      f"{r['refused'] + r['other_status']:>7}")
     a = res["autoscale"]

@@ -69,3 +69,26 @@ def test_two_replicas_on_ray_serve_answer_as_the_plain_service_does(tmp_path):
         code = stop_process(proc, timeout=60)
         log.close()
     assert code == 0, (tmp_path / "cloud.log").read_text()[-3000:]
+
+
+def test_pinning_confines_every_thread_of_the_replica_to_one_cpu_chosen_by_its_rank():
+    assert deployment_options(replicas=2, pin_cpus=True)["ray_actor_options"]["runtime_env"]["env_vars"][
+        "EDGECLOUD_CLOUD_PIN_CPU"] == "1"
+    assert "EDGECLOUD_CLOUD_PIN_CPU" not in deployment_options(replicas=2)["ray_actor_options"]["runtime_env"][
+        "env_vars"]
+    # in a child process: pinning this one would confine the rest of the suite
+    code = """
+import os, threading, time
+from cloud_server.ray_app import pin_to_cpu
+ev = threading.Event()
+t = threading.Thread(target=ev.wait); t.start()          # a thread that exists before the pinning
+cpus = sorted(os.sched_getaffinity(0))
+cpu = pin_to_cpu(len(cpus) + 1)                          # the rank wraps around the CPUs
+sets = {tid: os.sched_getaffinity(int(tid)) for tid in os.listdir("/proc/self/task")}
+ev.set(); t.join()
+assert cpu == cpus[1 % len(cpus)], (cpu, cpus)
+assert len(sets) >= 2 and all(s == {cpu} for s in sets.values()), sets
+print("ok", cpu)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.startswith("ok"), r.stderr[-2000:]
