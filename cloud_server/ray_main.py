@@ -8,7 +8,7 @@ import threading
 import time
 from typing import Any
 
-__all__ = ["APP_NAME", "run_on_ray", "start_ray"]
+__all__ = ["APP_NAME", "HA_PROXY_ENV", "run_on_ray", "start_ray"]
 
 log = logging.getLogger(__name__)
 
@@ -20,10 +20,23 @@ APP_NAME = "cloud"
 LOCAL_OBJECT_STORE_BYTES = 256 * 1024 * 1024
 
 
+#: Ray Serve's HAProxy ingress (``RAY_SERVE_ENABLE_HA_PROXY``; the binary comes with ray[serve]) instead of
+#: its Python proxy: HAProxy forwards each request to a replica's own HTTP port. Measured here (README):
+#: the Python proxy capped the cloud at about 44 requests/s whatever the replicas, HAProxy let two pinned
+#: replicas serve 1.7 times one.
+HA_PROXY_ENV = "RAY_SERVE_ENABLE_HA_PROXY"
+
+
 def start_ray(*, num_cpus: int | None = None, address: str | None = None) -> None:
     """Join the cluster at ``address``, or start a local one whose processes talk over loopback only. A local
     cluster's object store is kept small (``LOCAL_OBJECT_STORE_BYTES``): frames and answers travel in the
-    requests, not as objects, and a container's /dev/shm is small."""
+    requests, not as objects, and a container's /dev/shm is small. A local cluster uses Serve's HAProxy
+    ingress unless ``RAY_SERVE_ENABLE_HA_PROXY`` is set (to 0 for the Python proxy); a cluster joined at
+    ``address`` uses whatever its nodes were started with (``deploy/k8s`` sets it)."""
+    import os
+
+    if not address:  # read by the Serve controller and proxies, processes that ray.init starts from here
+        os.environ.setdefault(HA_PROXY_ENV, "1")
     import ray
 
     if address:

@@ -156,3 +156,12 @@ def test_the_rayservice_embeds_the_serve_config_file_and_it_builds_the_cloud_app
     # the workers can hold the autoscaler's largest number of replicas, one CPU each
     per_pod = int(worker["rayStartParams"]["num-cpus"])
     assert per_pod * worker["maxReplicas"] >= int(app.args["max_replicas"])
+
+
+def test_every_ray_node_serves_through_haproxy():
+    from cloud_server.ray_main import HA_PROXY_ENV
+
+    for owner, template in _pod_templates():
+        if owner.startswith("ray-"):
+            env = {e["name"]: e.get("value") for c in template["spec"]["containers"] for e in c.get("env", [])}
+            assert env.get(HA_PROXY_ENV) == "1", owner  # the controller and proxies read it on every node

@@ -44,6 +44,9 @@ spec:
               env:
                 - name: EDGECLOUD_CLOUD_TOKEN
                   valueFrom: {secretKeyRef: {name: edgecloud-tokens, key: cloud-token}}
+                # Serve's HAProxy ingress instead of its Python proxy (README: the proxy capped the cloud)
+                - name: RAY_SERVE_ENABLE_HA_PROXY
+                  value: "1"
               ports:
                 - {name: gcs, containerPort: 6379}
                 - {name: dashboard, containerPort: 8265}
@@ -81,6 +84,8 @@ spec:
                 env:
                   - name: EDGECLOUD_CLOUD_TOKEN
                     valueFrom: {secretKeyRef: {name: edgecloud-tokens, key: cloud-token}}
+                  - name: RAY_SERVE_ENABLE_HA_PROXY
+                    value: "1"
                 ports:
                   - {name: serve, containerPort: 8000}
                 resources:

@@ -92,3 +92,21 @@ print("ok", cpu)
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.startswith("ok"), r.stderr[-2000:]
+
+
+def test_a_local_cluster_serves_through_haproxy_unless_told_otherwise(monkeypatch):
+    import ray
+
+    from cloud_server.ray_main import HA_PROXY_ENV, LOCAL_OBJECT_STORE_BYTES, start_ray
+
+    calls = []
+    monkeypatch.setattr(ray, "init", lambda **kw: calls.append(kw))
+    monkeypatch.delenv(HA_PROXY_ENV, raising=False)
+    start_ray(num_cpus=2)
+    assert os.environ[HA_PROXY_ENV] == "1" and calls[-1]["object_store_memory"] == LOCAL_OBJECT_STORE_BYTES
+    monkeypatch.setenv(HA_PROXY_ENV, "0")  # the user's choice stands
+    start_ray(num_cpus=2)
+    assert os.environ[HA_PROXY_ENV] == "0"
+    monkeypatch.delenv(HA_PROXY_ENV)
+    start_ray(address="ray://head:10001")  # a cluster of one's own: its nodes' environment decides
+    assert HA_PROXY_ENV not in os.environ and calls[-1]["address"] == "ray://head:10001"
