@@ -222,8 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--replicas", type=_positive(int), nargs="+", default=[1, 2], help="fixed replica counts")
     rs.add_argument("--rounds", type=_positive(int), default=2, help="alternating rounds per replica count")
     rs.add_argument("--requests", type=_positive(int), default=300, help="POSTs per round")
-    rs.add_argument("--concurrency", type=_positive(int), default=16,
-                    help="hey's connections (16: enough to keep two replicas' batches full)")
+    rs.add_argument("--concurrency", type=_positive(int), default=32,
+                    help="hey's connections (32: enough in flight to keep two replicas' batches of 8 full)")
     rs.add_argument("--max-replicas", type=_positive(int), default=2, help="the autoscaler's most replicas")
     rs.add_argument("--target-ongoing", type=_positive(float), default=2.0,
                     help="the autoscaler's ongoing requests per replica")
