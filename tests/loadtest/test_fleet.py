@@ -144,3 +144,32 @@ def test_a_fleet_of_20_robots_rides_through_a_replica_kill_a_link_cut_and_an_edg
     assert edge["restored_s"] is not None and edge["home_again_s"] is not None
     assert set(report["edges"]) == set(edge_names(2))
     assert {r["robot"] for r in report["robots"]} == set(robot_names(20))
+
+
+def test_an_edge_drops_the_frames_of_robots_it_does_not_own_unread():
+    from edge_client.zenoh_bridge import ZenohBridge
+
+    bridge = ZenohBridge(EdgeSettings(cloud_token="t", fleet_group="site", name="edge-a"), service=None)
+    bridge.membership = Membership(session=None, group="site", name="edge-a")
+    bridge.membership.update("edge-b", True)
+    theirs = next(r for r in robot_names(50) if not bridge.membership.owns(r))
+    mine = next(r for r in robot_names(50) if bridge.membership.owns(r))
+    read: list[str] = []
+
+    class Payload:
+        def __init__(self, robot: str) -> None:
+            self.robot = robot
+
+        def to_bytes(self) -> bytes:
+            read.append(self.robot)
+            return b"frame"
+
+    class Sample:
+        def __init__(self, robot: str) -> None:
+            self.key_expr, self.payload, self.attachment = f"edgecloud/{robot}/frames", Payload(robot), None
+
+    bridge._on_sample(Sample(theirs))
+    bridge._on_sample(Sample(mine))
+    assert read == [mine] and bridge.not_owned == 1
+    assert bridge.fleet() == {"group": "site", "name": "edge-a", "members": ["edge-a", "edge-b"], "changes": 1,
+                              "not_owned": 1}
