@@ -282,8 +282,10 @@ def run_fleet(cfg: FleetConfig, out: str | Path, frames: Sequence[Frame]) -> dic
     t_setup = time.perf_counter()
     with _fleet(cfg, out) as fl:
         setup_s = time.perf_counter() - t_setup
-        sessions = {r: zenoh.open(_zenoh_config(fl["robot_router"])) for r in robots}
-        try:
+        sessions: dict[str, Any] = {}
+        try:  # every session opened is closed (a process with an open session hangs at exit)
+            for r in robots:
+                sessions[r] = zenoh.open(_zenoh_config(fl["robot_router"]))
             _until_answered(sessions, frames)
             events: list[dict[str, Any]] = []
             replicas_before: set[str] = set()
