@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import csv
 import functools
 import math
 import sys
@@ -503,14 +502,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _write(out: Path, report: dict[str, Any], runs: dict[str, list[Any]]) -> None:
+    from loadtest.generator import write_records_csv
     from scenarios.report import write_json
 
     write_json(report, out / "report.json")
-    rows = [r.to_row() for recs in runs.values() for r in recs]
-    with (out / "requests.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["run"])
-        w.writeheader()
-        w.writerows(rows)
+    write_records_csv(out / "requests.csv", (r for recs in runs.values() for r in recs))
 
 
 def _f(x: Any, spec: str, scale: float = 1.0) -> str:

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from loadtest.generator import Load, Record
+from loadtest.generator import Load, Record, write_records_csv
 from loadtest.stream import Frame
 
 __all__ = ["FleetConfig", "TcpRelay", "format_fleet", "robot_names", "run_fleet"]
@@ -273,6 +273,7 @@ def run_fleet(cfg: FleetConfig, out: str | Path, frames: Sequence[Frame]) -> dic
 
     from edge_client.fleet import owner_of
     from loadtest.zenoh_load import run_zenoh_load
+    from scenarios.report import write_json
 
     if not frames:
         raise ValueError("no frames to stream")
@@ -318,8 +319,8 @@ def run_fleet(cfg: FleetConfig, out: str | Path, frames: Sequence[Frame]) -> dic
     records = [rec for recs in per_robot for rec in recs]
     owners = {r: owner_of(r, edge_names(cfg.edges)) for r in robots}
     report = summarize(cfg, records, events, owners, setup_s=setup_s)
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    _write_csv(out / "requests.csv", records)
+    write_json(report, out / "report.json")
+    write_records_csv(out / "requests.csv", records)
     return report
 
 
@@ -456,16 +457,6 @@ def _recovery(event: dict[str, Any], records: Sequence[Record], owners: dict[str
         rejoin = [r.sent_s for r in after if r.sent_s >= back_at and r.status == 200 and r.edge == event["edge"]]
         out["home_again_s"] = min(rejoin) - t if rejoin else None
     return out
-
-
-def _write_csv(path: Path, records: Sequence[Record]) -> None:
-    import csv
-
-    rows = [r.to_row() for r in records]
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["run"])
-        w.writeheader()
-        w.writerows(rows)
 
 
 def _num(v: float | None, fmt: str = ".0f") -> str:

@@ -17,8 +17,9 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections.abc import Callable, Coroutine, Mapping, Sequence
+from collections.abc import Callable, Coroutine, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -27,7 +28,7 @@ from numpy.typing import NDArray
 from loadtest.stream import Frame
 from serving.http import client_limits, post_retrying_stale
 
-__all__ = ["Load", "Record", "drive", "poisson_arrivals", "run_load"]
+__all__ = ["Load", "Record", "drive", "poisson_arrivals", "run_load", "write_records_csv"]
 
 
 @dataclass(frozen=True)
@@ -143,6 +144,17 @@ class Record:
             d, t = r.pop(f"{k}_d", None), r.pop(f"{k}_theta", None)
             r[k] = None if d is None or t is None else (float(d), float(t))
         return cls(**r)
+
+
+def write_records_csv(path: str | Path, records: Iterable[Record]) -> None:
+    """One row per record (:meth:`Record.to_row`), the columns of the first row."""
+    import csv
+
+    rows = [r.to_row() for r in records]
+    with Path(path).open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["run"])
+        w.writeheader()
+        w.writerows(rows)
 
 
 def _norm(p: Mapping[str, Any] | None) -> tuple[float, float] | None:
