@@ -26,15 +26,11 @@ import threading
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["FLEET_PREFIX", "Membership", "member_key", "owner_of"]
+from serving.zenoh_util import fleet_key
+
+__all__ = ["Membership", "owner_of"]
 
 log = logging.getLogger(__name__)
-
-FLEET_PREFIX = "edgecloud/fleet"
-
-
-def member_key(group: str, name: str) -> str:
-    return f"{FLEET_PREFIX}/{group}/{name}"
 
 
 def _weight(member: str, robot: str) -> int:
@@ -68,8 +64,8 @@ class Membership:
         """Watch the group (with the tokens already declared), then declare this edge's own token: an edge
         that joins knows the group before the others hand it robots."""
         live = self._session.liveliness()
-        self._subscriber = live.declare_subscriber(f"{FLEET_PREFIX}/{self.group}/*", self._on_token, history=True)
-        self._token = live.declare_token(member_key(self.group, self.name))
+        self._subscriber = live.declare_subscriber(fleet_key(self.group), self._on_token, history=True)
+        self._token = live.declare_token(fleet_key(self.group, self.name))
         log.info("fleet group %s: joined as %s", self.group, self.name)
 
     def stop(self) -> None:

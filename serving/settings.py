@@ -1,21 +1,25 @@
 """What the two services' settings share: the listener, the HTTP server's keep-alive, the model assets, the
-input limits, Zenoh and the log level. Each service adds its own fields and its environment prefix."""
+input limits, Zenoh (and its links' security) and the log level. Each service adds its own fields and its
+environment prefix."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
-from pydantic_settings import BaseSettings
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from serving.http import SERVER_KEEP_ALIVE_S
-from serving.zenoh_util import ZenohSettings
+from serving.zenoh_util import ZenohSettingError, ZenohSettings
 
 __all__ = ["ServiceSettings"]
 
 
 class ServiceSettings(BaseSettings):
+    # a validation error shows the field's name, not the value it was given (a token, a password)
+    model_config = SettingsConfigDict(hide_input_in_errors=True)
+
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
     keep_alive_s: float = Field(SERVER_KEEP_ALIVE_S, gt=0, le=3600,
@@ -32,6 +36,18 @@ class ServiceSettings(BaseSettings):
     zenoh_mode: str = "peer"
     zenoh_connect: list[str] = Field(default_factory=list)
     zenoh_listen: list[str] = Field(default_factory=list)
+    zenoh_tls_root_ca: Path | None = Field(None, description="PEM of the CA that signed the router's certificate "
+                                           "(needed by tls/ endpoints and mTLS)")
+    zenoh_tls_cert: Path | None = Field(None, description="this service's certificate (PEM), for mTLS or a tls/ "
+                                        "listener")
+    zenoh_tls_key: Path | None = Field(None, description="the private key (PEM) of zenoh_tls_cert")
+    zenoh_tls_mtls: bool = Field(False, description="mutual TLS: show zenoh_tls_cert to the router")
+    zenoh_user: str | None = Field(None, description="username for the router's user/password authentication "
+                                   "(and its access control's subject)")
+    zenoh_password: SecretStr | None = Field(None, description="password of zenoh_user; never logged")
+    zenoh_auth_dictionary: Path | None = Field(None, description="user:password file, when this service is the "
+                                               "router others connect to")
+    zenoh_acl: Path | None = Field(None, description="JSON5 access_control file, when this service is the router")
     telemetry_period_s: float = Field(1.0, gt=0)
     log_level: str = "info"
 
@@ -42,6 +58,21 @@ class ServiceSettings(BaseSettings):
             raise ValueError("zenoh_mode must be peer, client or router")
         return v
 
+    @model_validator(mode="after")
+    def _zenoh_security(self) -> ServiceSettings:
+        if self.zenoh_enabled:  # the files are checked when the session will be opened
+            try:
+                self.zenoh  # noqa: B018 - builds and checks the settings
+            except ZenohSettingError as exc:
+                name = f"zenoh_{exc.setting}"
+                env = f"{self.model_config.get('env_prefix', '')}{name}".upper()
+                raise ValueError(exc.named(f"{name} ({env})")) from None
+        return self
+
     @property
     def zenoh(self) -> ZenohSettings:
-        return ZenohSettings(self.zenoh_mode, tuple(self.zenoh_connect), tuple(self.zenoh_listen))
+        return ZenohSettings(self.zenoh_mode, tuple(self.zenoh_connect), tuple(self.zenoh_listen),
+                             tls_root_ca=self.zenoh_tls_root_ca, tls_cert=self.zenoh_tls_cert,
+                             tls_key=self.zenoh_tls_key, tls_mtls=self.zenoh_tls_mtls, user=self.zenoh_user,
+                             password=self.zenoh_password, auth_dictionary=self.zenoh_auth_dictionary,
+                             acl=self.zenoh_acl)

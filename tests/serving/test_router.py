@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import signal
 import socket
 import subprocess
@@ -12,6 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from serving.zenoh_util import ZenohSettings, make_config
 
 EXE = Path(sys.executable).parent / "edgecloud-zenoh-router"
 
@@ -25,11 +26,7 @@ def _port() -> int:
 def _client(endpoint: str):
     import zenoh
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("client"))
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
+    return zenoh.open(make_config(ZenohSettings("client", connect=(endpoint,))))
 
 
 def test_two_clients_talk_through_the_router_and_it_stops_on_sigterm():
