@@ -1,0 +1,206 @@
+"""``python -m serving.zenoh_certs`` (``make certs``): the certificates of a site's Zenoh TLS links, made with
+the ``openssl`` command line (stdlib only, so that it runs before anything is installed).
+
+    python -m serving.zenoh_certs --out certs --client edge --client cloud --client robot1
+
+writes into ``--out``:
+
+    ca.pem, ca.key            the site's certificate authority (every participant's ``tls_root_ca``)
+    router.pem, router.key    the router's certificate: SANs localhost, 127.0.0.1 and the compose service
+                              names zenoh, edge and cloud (``--san`` adds more); for listeners and mTLS
+    <client>.pem, .key        one per ``--client``: common name = the name (what an ACL's
+                              ``cert_common_names`` matches), for mutual TLS
+
+It is idempotent: the CA is made only when missing, and a certificate is kept while it is signed by that CA,
+matches its key, carries the names asked for and is valid for 30 more days; otherwise it is made again. Keys
+are EC P-256, written with mode 0600.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import os
+import secrets
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["DEFAULT_CLIENTS", "ROUTER_SANS", "SiteCerts", "make_certs", "main"]
+
+#: Names a router is reached by here and in docker-compose.yml (its services zenoh, edge and cloud).
+ROUTER_SANS = ("localhost", "127.0.0.1", "zenoh", "edge", "cloud")
+DEFAULT_CLIENTS = ("edge", "cloud", "robot1")
+_RENEW_BEFORE_S = 30 * 24 * 3600
+
+
+@dataclass(frozen=True)
+class SiteCerts:
+    """Where :func:`make_certs` put the files; ``made`` lists the files it (re)made this time."""
+
+    folder: Path
+    clients: tuple[str, ...]
+    made: tuple[str, ...]
+
+    @property
+    def ca(self) -> Path:
+        return self.folder / "ca.pem"
+
+    @property
+    def router_cert(self) -> Path:
+        return self.folder / "router.pem"
+
+    @property
+    def router_key(self) -> Path:
+        return self.folder / "router.key"
+
+    def client_cert(self, name: str) -> Path:
+        return self.folder / f"{name}.pem"
+
+    def client_key(self, name: str) -> Path:
+        return self.folder / f"{name}.key"
+
+
+def _openssl(*args: str, input: bytes | None = None) -> subprocess.CompletedProcess[bytes]:
+    exe = shutil.which("openssl")
+    if exe is None:
+        raise FileNotFoundError("the openssl command is not installed (apt-get install openssl)")
+    return subprocess.run([exe, *args], input=input, capture_output=True, check=False)
+
+
+def _run(*args: str) -> bytes:
+    r = _openssl(*args)
+    if r.returncode != 0:
+        raise RuntimeError(f"openssl {args[0]} failed: {r.stderr.decode(errors='replace').strip()}")
+    return r.stdout
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data)
+    os.chmod(path, 0o600)  # when the file was there before with a wider mode
+
+
+def _new_key(path: Path) -> None:
+    _write_private(path, _run("genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256"))
+
+
+def _san(names: Sequence[str]) -> str:
+    out = []
+    for n in names:
+        try:
+            out.append(f"IP:{ipaddress.ip_address(n)}")
+        except ValueError:
+            out.append(f"DNS:{n}")
+    return ",".join(out)
+
+
+def _sans_of(cert: Path) -> set[str]:
+    text = _run("x509", "-noout", "-ext", "subjectAltName", "-in", str(cert)).decode()
+    body = text.split("\n", 1)[1] if "\n" in text else ""
+    return {s.strip().replace("IP Address:", "IP:") for s in body.replace("\n", ",").split(",") if s.strip()}
+
+
+def _valid(cert: Path, key: Path, ca: Path, sans: Sequence[str]) -> bool:
+    if not (cert.is_file() and key.is_file()):
+        return False
+    if _openssl("verify", "-CAfile", str(ca), str(cert)).returncode != 0:
+        return False
+    if _openssl("x509", "-checkend", str(_RENEW_BEFORE_S), "-noout", "-in", str(cert)).returncode != 0:
+        return False
+    cert_pub = _openssl("x509", "-pubkey", "-noout", "-in", str(cert)).stdout
+    key_pub = _openssl("pkey", "-pubout", "-in", str(key)).stdout
+    if not cert_pub or cert_pub != key_pub:
+        return False
+    return _sans_of(cert) == set(_san(sans).split(","))
+
+
+def _sign(tmp: Path, ca: Path, ca_key: Path, cert: Path, key: Path, cn: str, sans: Sequence[str], usage: str,
+          days: int) -> None:
+    cfg = tmp / "leaf.cnf"
+    cfg.write_text("[req]\ndistinguished_name = dn\nprompt = no\n[dn]\nCN = " + cn + "\n"
+                   "[leaf]\nbasicConstraints = critical,CA:FALSE\nkeyUsage = critical,digitalSignature\n"
+                   f"extendedKeyUsage = {usage}\nsubjectAltName = {_san(sans)}\n"
+                   "subjectKeyIdentifier = hash\nauthorityKeyIdentifier = keyid\n")
+    _new_key(key)
+    csr = tmp / "leaf.csr"
+    _run("req", "-new", "-config", str(cfg), "-key", str(key), "-out", str(csr))
+    _run("x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key), "-set_serial",
+         f"0x{secrets.token_hex(16)}", "-days", str(days), "-sha256", "-extfile", str(cfg), "-extensions", "leaf",
+         "-out", str(cert))
+
+
+def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_CLIENTS,
+               router_names: Sequence[str] = ROUTER_SANS, days: int = 825, ca_days: int = 3650) -> SiteCerts:
+    """Make (or keep) the CA, the router's certificate and one client certificate per name in ``out``.
+
+    Example::
+
+        certs = make_certs("certs", clients=["edge", "robot1"])
+        ZenohSettings("client", connect=("tls/localhost:7447",), tls_root_ca=str(certs.ca))
+    """
+    for name in clients:
+        if not name or name in ("ca", "router") or any(c in name for c in "/\\ \t\n*$?#"):
+            raise ValueError(f"client name {name!r} must be a plain word other than ca and router")
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    ca, ca_key = folder / "ca.pem", folder / "ca.key"
+    made: list[str] = []
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        if not (ca.is_file() and ca_key.is_file()):
+            cfg = tmp / "ca.cnf"
+            cfg.write_text("[req]\ndistinguished_name = dn\nprompt = no\n[dn]\nCN = edgecloud site CA\n"
+                           "[ca]\nbasicConstraints = critical,CA:TRUE\nkeyUsage = critical,keyCertSign,cRLSign\n"
+                           "subjectKeyIdentifier = hash\n")
+            _new_key(ca_key)
+            _run("req", "-x509", "-new", "-config", str(cfg), "-extensions", "ca", "-key", str(ca_key), "-sha256",
+                 "-days", str(ca_days), "-set_serial", f"0x{secrets.token_hex(16)}", "-out", str(ca))
+            made.append(ca.name)
+        leaves = [("router", "router", list(router_names), "serverAuth,clientAuth")]
+        leaves += [(name, name, [name], "clientAuth") for name in clients]
+        for stem, cn, sans, usage in leaves:
+            cert, key = folder / f"{stem}.pem", folder / f"{stem}.key"
+            if not _valid(cert, key, ca, sans):
+                _sign(tmp, ca, ca_key, cert, key, cn, sans, usage, days)
+                made.append(cert.name)
+    return SiteCerts(folder, tuple(clients), tuple(made))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m serving.zenoh_certs", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", default="certs", help="folder for the files (created; git-ignored as certs/)")
+    p.add_argument("--client", action="append", metavar="NAME",
+                   help="a participant that gets a client certificate (repeatable; default "
+                   f"{' '.join(DEFAULT_CLIENTS)})")
+    p.add_argument("--san", action="append", default=[], metavar="NAME",
+                   help="another DNS name or IP address of the router (repeatable), beside " + ", ".join(ROUTER_SANS))
+    p.add_argument("--days", type=int, default=825, help="validity of the router's and clients' certificates")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.days < 31:
+        print("zenoh_certs: error: --days must be at least 31 (certificates are renewed 30 days before they end)",
+              file=sys.stderr)
+        return 2
+    try:
+        certs = make_certs(args.out, clients=args.client or DEFAULT_CLIENTS,
+                           router_names=(*ROUTER_SANS, *(s for s in args.san if s not in ROUTER_SANS)),
+                           days=args.days)
+    except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
+        print(f"zenoh_certs: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"{certs.folder}: " + (f"made {', '.join(certs.made)}" if certs.made else "every certificate still valid"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,56 @@
+"""``make certs`` (``serving.zenoh_certs``): a CA, the router's and the clients' certificates, made once."""
+
+from __future__ import annotations
+
+import shutil
+import stat
+import subprocess
+
+import pytest
+
+from serving.zenoh_certs import ROUTER_SANS, main, make_certs
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
+
+
+def _openssl(*args: str) -> str:
+    return subprocess.run(["openssl", *args], capture_output=True, text=True, check=True).stdout
+
+
+def test_the_certificates_carry_the_names_and_uses_and_the_keys_are_private(tmp_path):
+    certs = make_certs(tmp_path, clients=["edge", "robot1"])
+    assert set(certs.made) == {"ca.pem", "router.pem", "edge.pem", "robot1.pem"}
+    for cert in (certs.router_cert, certs.client_cert("edge"), certs.client_cert("robot1")):
+        _openssl("verify", "-CAfile", str(certs.ca), str(cert))  # check=True: signed by the CA
+    router = _openssl("x509", "-in", str(certs.router_cert), "-noout", "-text")
+    for name in ROUTER_SANS:
+        assert (f"IP Address:{name}" if name[0].isdigit() else f"DNS:{name}") in router
+    assert "TLS Web Server Authentication" in router and "CA:FALSE" in router
+    robot = _openssl("x509", "-in", str(certs.client_cert("robot1")), "-noout", "-subject", "-ext", "extendedKeyUsage")
+    assert "CN = robot1" in robot and "TLS Web Client Authentication" in robot
+    assert "CA:TRUE" in _openssl("x509", "-in", str(certs.ca), "-noout", "-ext", "basicConstraints")
+    for key in tmp_path.glob("*.key"):
+        assert stat.S_IMODE(key.stat().st_mode) == 0o600, key
+
+
+def test_it_is_idempotent_and_remakes_only_what_is_missing_or_wrong(tmp_path):
+    first = make_certs(tmp_path, clients=["edge"])
+    ca = first.ca.read_bytes()
+    router = first.router_cert.read_bytes()
+    assert make_certs(tmp_path, clients=["edge"]).made == ()
+    assert make_certs(tmp_path, clients=["edge", "robot2"]).made == ("robot2.pem",)
+    first.client_key("edge").unlink()
+    assert make_certs(tmp_path, clients=["edge"]).made == ("edge.pem",)  # a new key, so a new certificate
+    assert make_certs(tmp_path, clients=["edge"], router_names=(*ROUTER_SANS, "zenoh.site-a")).made == ("router.pem",)
+    assert first.ca.read_bytes() == ca and first.router_cert.read_bytes() != router
+
+
+def test_the_command(tmp_path, capsys):
+    assert main(["--out", str(tmp_path), "--client", "robot1", "--san", "10.0.0.2"]) == 0
+    assert "made ca.pem, router.pem, robot1.pem" in capsys.readouterr().out
+    assert "IP Address:10.0.0.2" in _openssl("x509", "-in", str(tmp_path / "router.pem"), "-noout", "-ext",
+                                             "subjectAltName")
+    assert main(["--out", str(tmp_path), "--client", "robot1", "--san", "10.0.0.2"]) == 0
+    assert "every certificate still valid" in capsys.readouterr().out
+    assert main(["--out", str(tmp_path), "--client", "ca"]) == 1
+    assert "must be a plain word" in capsys.readouterr().err
