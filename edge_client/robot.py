@@ -6,6 +6,8 @@ and listens on ``edgecloud/<robot>/results``. Prints one line per answer and a s
 frame was answered or ``--timeout`` seconds after the last frame.
 
     edgecloud-robot --connect tcp/127.0.0.1:7447 --frames 100 --fps 10
+    EDGECLOUD_ZENOH_PASSWORD=... edgecloud-robot --mode client --connect tls/zenoh:7447 \
+        --tls-root-ca certs/ca.pem --user robot1 --robot robot1
 """
 
 from __future__ import annotations
@@ -23,7 +25,17 @@ from typing import Any
 
 import numpy as np
 
-from serving.zenoh_util import FrameHeader, ZenohSettings, frames_key, make_config, results_key
+from serving.zenoh_util import (
+    FrameHeader,
+    ZenohSettingError,
+    ZenohSettings,
+    add_security_args,
+    frames_key,
+    make_config,
+    results_key,
+    security_from_args,
+    setting_flag,
+)
 
 __all__ = ["RobotStream", "main", "run_stream"]
 
@@ -145,7 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", default="robot1", help="robot name in the key expressions")
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer", help="zenoh mode")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer",
+                   help="zenoh mode (client with any link security: peers link past the router)")
     p.add_argument("--frames", type=int, default=100, help="frames of the generated run")
     p.add_argument("--folder", type=Path, help="stream these images instead of a generated run")
     p.add_argument("--fps", type=float, default=10.0, help="frame rate")
@@ -153,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["PNG", "JPEG"], default="PNG", help="encoding of generated frames")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for answers after the last frame")
     p.add_argument("--quiet", action="store_true", help="only the summary")
+    add_security_args(p)
     return p
 
 
@@ -164,9 +178,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     import zenoh
 
     try:
+        conf = make_config(ZenohSettings(args.mode, tuple(args.connect), tuple(args.listen),
+                                         **security_from_args(args)))
+    except ZenohSettingError as exc:
+        print(f"edgecloud-robot: error: {exc.named(setting_flag(exc.setting))}", file=sys.stderr)
+        return 2
+    try:
         frames = (folder_frames(args.folder) if args.folder
                   else generated_frames(args.frames, seed=args.seed, fps=args.fps, fmt=args.format))
-        conf = make_config(ZenohSettings(args.mode, tuple(args.connect), tuple(args.listen)))
     except (FileNotFoundError, ValueError) as exc:
         print(f"edgecloud-robot: error: {exc}", file=sys.stderr)
         return 2
@@ -189,7 +208,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                       f"thr {d['threshold'] if d['threshold'] is not None else float('inf'):.2e}"
                       + ("  DEGRADED" if a.get("degraded") else ""))
 
-    with zenoh.open(conf) as session:
+    try:
+        session = zenoh.open(conf)
+    except Exception as exc:  # zenoh's own error type: no router reached, or the router refused the link
+        print(f"edgecloud-robot: error: cannot open the zenoh session: {exc}", file=sys.stderr)
+        return 1
+    with session:
         stream = run_stream(session, args.robot, frames, fps=args.fps, timeout=args.timeout, on_answer=show)
         show(stream)
     print(json.dumps(stream.summary(), indent=2))
