@@ -169,3 +169,52 @@ async def test_a_bad_frame_gets_the_same_error_over_zenoh_as_over_http():
     assert http["gif"] == (415, "unsupported_image_format")
     assert http["corrupt"] == (422, "invalid_image")
     assert http["infinite lam"] == http["unknown policy"] == (422, "invalid_parameter")
+
+
+async def test_behind_a_secured_router_the_edge_answers_its_robots_and_no_forged_frame(tmp_path):
+    """TLS, the site's users and the generated ACL, with the edge's settings from its environment's fields."""
+    from tests.zenoh_helpers import PASSWORDS, certs_in, client, session, tls_endpoint, write_site
+
+    certs = certs_in(tmp_path / "certs")  # skips without openssl
+    dictionary, acl = write_site(tmp_path / "site")
+    ep = tls_endpoint()
+    router = ZenohSettings("router", listen=(ep,), tls_cert=certs.router_cert, tls_key=certs.router_key,
+                           auth_dictionary=dictionary, acl=acl)
+    settings = EdgeSettings(cloud_token=TOKEN, zenoh_enabled=True, zenoh_mode="client", zenoh_connect=[ep],
+                            zenoh_tls_root_ca=certs.ca, zenoh_user="edge", zenoh_password=PASSWORDS["edge"],
+                            telemetry_period_s=0.2, policy="fast")
+    cloud = cloud_app()
+    async with cloud.router.lifespan_context(cloud):
+        client_ = CloudClient("http://cloud", TOKEN, transport=httpx.ASGITransport(app=cloud))
+        service = EdgeService(settings, predictor("fast"), client_, calibration())
+        with session(router):
+            bridge = ZenohBridge(settings, service)
+            await bridge.start()
+            answers: dict[str, list[int]] = {"robot1": [], "robot2": []}
+            telemetry: list[dict] = []
+            try:
+                with (session(client(ep, "robot1", tls_root_ca=certs.ca)) as r1,
+                      session(client(ep, "robot2", tls_root_ca=certs.ca)) as r2):
+                    for robot, s in (("robot1", r1), ("robot2", r2)):
+                        s.declare_subscriber(results_key(robot), lambda smp, robot=robot: answers[robot].append(
+                            json.loads(smp.payload.to_bytes())["frame"]["frame_id"]))
+                    r1.declare_subscriber(telemetry_key("robot1"),
+                                          lambda smp: telemetry.append(json.loads(smp.payload.to_bytes())))
+                    frame = png()
+                    deadline = time.monotonic() + 15
+                    k = 0
+                    while not answers["robot1"] and time.monotonic() < deadline:  # until the routes are in place
+                        k += 1
+                        r1.put(frames_key("robot1"), frame, attachment=FrameHeader(k, time.time()).encode())
+                        await asyncio.sleep(0.3)
+                    assert answers["robot1"], "robot1 got no answer through the secured router"
+                    r1.put(frames_key("robot2"), frame, attachment=FrameHeader(999, time.time()).encode())
+                    r1.put(frames_key("robot1"), frame, attachment=FrameHeader(1000, time.time()).encode())
+                    await _wait(lambda: 1000 in answers["robot1"])
+                    await _wait(lambda: len(telemetry) > 0)
+                    # the forged frame, sent first on the same links, would have reached the edge before 1000
+                    assert "robot2" not in bridge.telemetry() and answers["robot2"] == []
+                    assert telemetry[-1]["robot"] == "robot1"
+            finally:
+                await bridge.stop()
+                await client_.aclose()
