@@ -1,8 +1,8 @@
 """Training the fast tier: a ResNet-18 student distilled from the slow model, with a head that ranks its own gap.
 
-The student (:class:`perception.fast_tier.FastTierNet`) sees the frame at a reduced resolution (36x64 by
-default, half the slow model's side) and learns two things from the slow model's outputs ``y_slow`` on the
-same frames:
+The student (:class:`perception.fast_tier.FastTierNet`) sees the frame at a reduced resolution (54x96 by
+default, three quarters of the slow model's side) and learns two things from the slow model's outputs
+``y_slow`` on the same frames:
 
 * the regression, by MSE to ``y_slow`` (distillation: Lemma 1's gap ``L(y_fast, y_slow)`` is the loss);
 * a score ``s`` per frame that orders frames by their realized gap ``e = ||y_fast - y_slow||^2`` (computed
@@ -63,8 +63,8 @@ class DistillConfig:
     qat_lr: float = 1e-4
     weight_decay: float = 1e-4
     warmup_steps: int = 200
-    height: int = 36
-    width: int = 64
+    height: int = 54
+    width: int = 96
     gap_loss: Literal["rank", "nll"] = "rank"
     gap_weight: float = 0.01
     rank_margin: float = 0.25
@@ -164,6 +164,7 @@ def cached_arrays(path: Path, build: Callable[[], dict[str, NDArray[Any]]], meta
         parts.mkdir(parents=True, exist_ok=True)
         stamp.write_text(json.dumps(meta))
     data = build()
+    path.parent.mkdir(parents=True, exist_ok=True)  # a new output folder: made after the work, not before
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, meta=np.asarray(json.dumps(meta)), **data)  # type: ignore[arg-type]
     tmp.replace(path)

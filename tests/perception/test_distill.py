@@ -167,3 +167,20 @@ def test_the_command_refuses_bad_arguments(tmp_path, capsys):
     assert "unknown stage" in capsys.readouterr().err
     assert train_main(["--out", str(tmp_path / "x"), "--slow-from", str(tmp_path / "nowhere")]) == 2
     assert "model_card.json not found" in capsys.readouterr().err
+
+
+def test_cached_arrays_makes_its_folder_and_reuses_what_it_wrote(tmp_path):
+    from perception.distill import cached_arrays
+
+    calls = []
+
+    def build():
+        calls.append(1)
+        return {"x": np.arange(3)}
+
+    path = tmp_path / "new" / "folder" / "pairs.npz"  # a folder that does not exist yet
+    first = cached_arrays(path, build, {"k": 1})
+    again = cached_arrays(path, build, {"k": 1})
+    other = cached_arrays(path, build, {"k": 2})
+    assert path.is_file() and len(calls) == 2
+    assert first["x"].tolist() == again["x"].tolist() == other["x"].tolist() == [0, 1, 2]
