@@ -10,8 +10,8 @@ export CONTAINERS_CONF ?= $(CURDIR)/deploy/containers.conf
 
 # Extra arguments of edgecloud-train for `make models` (for example --slow-from perception/assets).
 TRAIN_ARGS ?=
-# Where `make certs` writes the Zenoh TLS certificates, and its extra arguments (for example
-# CERT_ARGS='--client edge --client cloud --client robot1 --client robot2 --san zenoh.site-a.example').
+# Where `make certs` writes the certificates (Zenoh TLS and the services' HTTPS), and its extra arguments (for
+# example CERT_ARGS='--client edge --client cloud --client robot1 --client robot2 --san zenoh.site-a.example').
 CERTS_DIR ?= certs
 CERT_ARGS ?=
 
@@ -49,10 +49,11 @@ taxinet: install
 rover: install
 	$(BIN)/edgecloud-rover --out runs/rover
 
-## certs: a site CA, the Zenoh router's certificate (SANs localhost, 127.0.0.1, zenoh, edge, cloud) and client
-## certificates (edge, cloud, robot1 unless CERT_ARGS names others) in $(CERTS_DIR)/; run again, it keeps what is valid
+## certs: a site CA, the Zenoh router's certificate (SANs localhost, 127.0.0.1, zenoh, edge, cloud), client
+## certificates (edge, cloud, robot1 unless CERT_ARGS names others) and the HTTPS certificates of the edge and the
+## cloud (edge-https.pem, cloud-https.pem) in $(CERTS_DIR)/; run again, it keeps what is valid
 certs:
-	$(PYTHON) -m serving.zenoh_certs --out $(CERTS_DIR) $(CERT_ARGS)
+	$(PYTHON) -m serving.certs --out $(CERTS_DIR) $(CERT_ARGS)
 
 ## test: lint and type-check, then the default test suite (everything but the container stack)
 test: lint

@@ -15,9 +15,9 @@ from typing import Any
 import pytest
 from pydantic import SecretStr
 
+from serving.certs import SiteCerts, make_certs
 from serving.local import free_port
 from serving.zenoh_acl import site_acl, write_acl
-from serving.zenoh_certs import SiteCerts, make_certs
 from serving.zenoh_util import ZenohSettings, make_config
 
 NO_OPENSSL = "openssl is not installed: the TLS tests make their certificates with it"

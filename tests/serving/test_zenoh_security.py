@@ -18,9 +18,9 @@ from pydantic import SecretStr
 
 from edge_client.fleet import Membership
 from edge_client.robot import main as robot_main
+from serving.certs import SiteCerts
 from serving.router import main as router_main
 from serving.zenoh_acl import site_acl, write_acl
-from serving.zenoh_certs import SiteCerts
 from serving.zenoh_util import (
     CLOUD_TELEMETRY,
     PASSWORD_ENV,

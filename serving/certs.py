@@ -1,15 +1,20 @@
-"""``python -m serving.zenoh_certs`` (``make certs``): the certificates of a site's Zenoh TLS links, made with
-the ``openssl`` command line (stdlib only, so that it runs before anything is installed).
+"""``python -m serving.certs`` (``make certs``): the certificates of a site, for the Zenoh TLS links and the
+services' HTTPS, made with the ``openssl`` command line (stdlib only, so that it runs before anything is
+installed).
 
-    python -m serving.zenoh_certs --out certs --client edge --client cloud --client robot1
+    python -m serving.certs --out certs --client edge --client cloud --client robot1 --server edge --server cloud
 
 writes into ``--out``:
 
-    ca.pem, ca.key            the site's certificate authority (every participant's ``tls_root_ca``)
-    router.pem, router.key    the router's certificate: SANs localhost, 127.0.0.1 and the compose service
+    ca.pem, ca.key            the site's certificate authority (every participant's ``tls_root_ca``, the
+                              edge's ``cloud_ca``, the CA a robot or a healthcheck verifies the edge with)
+    router.pem, router.key    the Zenoh router's certificate: SANs localhost, 127.0.0.1 and the compose service
                               names zenoh, edge and cloud (``--san`` adds more); for listeners and mTLS
     <client>.pem, .key        one per ``--client``: common name = the name (what an ACL's
-                              ``cert_common_names`` matches), for mutual TLS
+                              ``cert_common_names`` matches), for Zenoh's mutual TLS
+    <server>-https.pem, .key  one per ``--server``: an HTTPS server certificate (the services' ``tls_cert``
+                              and ``tls_key``), SANs the name (the compose service), localhost and 127.0.0.1
+                              (``--server-san`` adds more)
 
 It is idempotent: the CA is made only when missing, and a certificate is kept while it is signed by that CA,
 matches its key, carries the names asked for and is valid for 30 more days; otherwise it is made again. Keys
@@ -30,11 +35,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["DEFAULT_CLIENTS", "ROUTER_SANS", "SiteCerts", "make_certs", "main"]
+__all__ = ["DEFAULT_CLIENTS", "DEFAULT_SERVERS", "ROUTER_SANS", "SERVER_SANS", "SiteCerts", "make_certs", "main"]
 
 #: Names a router is reached by here and in docker-compose.yml (its services zenoh, edge and cloud).
 ROUTER_SANS = ("localhost", "127.0.0.1", "zenoh", "edge", "cloud")
 DEFAULT_CLIENTS = ("edge", "cloud", "robot1")
+#: The HTTPS servers: the services of docker-compose.yml, each also reached as localhost and 127.0.0.1 (by
+#: its healthcheck, and on one machine).
+DEFAULT_SERVERS = ("edge", "cloud")
+SERVER_SANS = ("localhost", "127.0.0.1")
 _RENEW_BEFORE_S = 30 * 24 * 3600
 
 
@@ -45,6 +54,7 @@ class SiteCerts:
     folder: Path
     clients: tuple[str, ...]
     made: tuple[str, ...]
+    servers: tuple[str, ...] = ()
 
     @property
     def ca(self) -> Path:
@@ -63,6 +73,13 @@ class SiteCerts:
 
     def client_key(self, name: str) -> Path:
         return self.folder / f"{name}.key"
+
+    def server_cert(self, name: str) -> Path:
+        """The HTTPS certificate of server ``name`` (its ``TLS_CERT``)."""
+        return self.folder / f"{name}-https.pem"
+
+    def server_key(self, name: str) -> Path:
+        return self.folder / f"{name}-https.key"
 
 
 def _openssl(*args: str, input: bytes | None = None) -> subprocess.CompletedProcess[bytes]:
@@ -135,18 +152,27 @@ def _sign(tmp: Path, ca: Path, ca_key: Path, cert: Path, key: Path, cn: str, san
          "-out", str(cert))
 
 
+def _check_name(kind: str, name: str) -> None:
+    if not name or name in ("ca", "router") or name.endswith("-https") or any(c in name for c in "/\\ \t\n*$?#"):
+        raise ValueError(f"{kind} name {name!r} must be a plain word other than ca and router, not ending in -https")
+
+
 def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_CLIENTS,
-               router_names: Sequence[str] = ROUTER_SANS, days: int = 825, ca_days: int = 3650) -> SiteCerts:
-    """Make (or keep) the CA, the router's certificate and one client certificate per name in ``out``.
+               router_names: Sequence[str] = ROUTER_SANS, servers: Sequence[str] = DEFAULT_SERVERS,
+               server_names: Sequence[str] = (), days: int = 825, ca_days: int = 3650) -> SiteCerts:
+    """Make (or keep) the CA, the router's certificate, one client certificate per name in ``clients`` and one
+    HTTPS server certificate per name in ``servers`` (SANs: the name, localhost, 127.0.0.1, ``server_names``).
 
     Example::
 
         certs = make_certs("certs", clients=["edge", "robot1"])
         ZenohSettings("client", connect=("tls/localhost:7447",), tls_root_ca=str(certs.ca))
+        CloudSettings(token="...", tls_cert=certs.server_cert("cloud"), tls_key=certs.server_key("cloud"))
     """
     for name in clients:
-        if not name or name in ("ca", "router") or any(c in name for c in "/\\ \t\n*$?#"):
-            raise ValueError(f"client name {name!r} must be a plain word other than ca and router")
+        _check_name("client", name)
+    for name in servers:
+        _check_name("server", name)
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     ca, ca_key = folder / "ca.pem", folder / "ca.key"
@@ -164,16 +190,19 @@ def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_
             made.append(ca.name)
         leaves = [("router", "router", list(router_names), "serverAuth,clientAuth")]
         leaves += [(name, name, [name], "clientAuth") for name in clients]
+        extra = [n for n in server_names if n not in SERVER_SANS]
+        leaves += [(f"{name}-https", name, list(dict.fromkeys([name, *SERVER_SANS, *extra])), "serverAuth")
+                   for name in servers]
         for stem, cn, sans, usage in leaves:
             cert, key = folder / f"{stem}.pem", folder / f"{stem}.key"
             if not _valid(cert, key, ca, sans):
                 _sign(tmp, ca, ca_key, cert, key, cn, sans, usage, days)
                 made.append(cert.name)
-    return SiteCerts(folder, tuple(clients), tuple(made))
+    return SiteCerts(folder, tuple(clients), tuple(made), tuple(servers))
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m serving.zenoh_certs", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="python -m serving.certs", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", default="certs", help="folder for the files (created; git-ignored as certs/)")
     p.add_argument("--client", action="append", metavar="NAME",
@@ -181,22 +210,28 @@ def build_parser() -> argparse.ArgumentParser:
                    f"{' '.join(DEFAULT_CLIENTS)})")
     p.add_argument("--san", action="append", default=[], metavar="NAME",
                    help="another DNS name or IP address of the router (repeatable), beside " + ", ".join(ROUTER_SANS))
-    p.add_argument("--days", type=int, default=825, help="validity of the router's and clients' certificates")
+    p.add_argument("--server", action="append", metavar="NAME",
+                   help="a service that gets an HTTPS server certificate NAME-https.pem (repeatable; default "
+                   f"{' '.join(DEFAULT_SERVERS)}); its SANs are NAME, {', '.join(SERVER_SANS)}")
+    p.add_argument("--server-san", action="append", default=[], metavar="NAME",
+                   help="another DNS name or IP address of every HTTPS server (repeatable)")
+    p.add_argument("--days", type=int, default=825, help="validity of the router's, clients' and servers' "
+                   "certificates")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.days < 31:
-        print("zenoh_certs: error: --days must be at least 31 (certificates are renewed 30 days before they end)",
+        print("certs: error: --days must be at least 31 (certificates are renewed 30 days before they end)",
               file=sys.stderr)
         return 2
     try:
         certs = make_certs(args.out, clients=args.client or DEFAULT_CLIENTS,
                            router_names=(*ROUTER_SANS, *(s for s in args.san if s not in ROUTER_SANS)),
-                           days=args.days)
+                           servers=args.server or DEFAULT_SERVERS, server_names=args.server_san, days=args.days)
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
-        print(f"zenoh_certs: error: {exc}", file=sys.stderr)
+        print(f"certs: error: {exc}", file=sys.stderr)
         return 1
     print(f"{certs.folder}: " + (f"made {', '.join(certs.made)}" if certs.made else "every certificate still valid"))
     return 0

@@ -1,4 +1,5 @@
-"""``make certs`` (``serving.zenoh_certs``): a CA, the router's and the clients' certificates, made once."""
+"""``make certs`` (``serving.certs``): a CA, the router's, the clients' and the HTTPS servers' certificates, made
+once."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import subprocess
 
 import pytest
 
-from serving.zenoh_certs import ROUTER_SANS, main, make_certs
+from serving.certs import ROUTER_SANS, SERVER_SANS, main, make_certs
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
 
@@ -18,9 +19,9 @@ def _openssl(*args: str) -> str:
 
 
 def test_the_certificates_carry_the_names_and_uses_and_the_keys_are_private(tmp_path):
-    certs = make_certs(tmp_path, clients=["edge", "robot1"])
-    assert set(certs.made) == {"ca.pem", "router.pem", "edge.pem", "robot1.pem"}
-    for cert in (certs.router_cert, certs.client_cert("edge"), certs.client_cert("robot1")):
+    certs = make_certs(tmp_path, clients=["edge", "robot1"], servers=["cloud"], server_names=["cloud.site-a"])
+    assert set(certs.made) == {"ca.pem", "router.pem", "edge.pem", "robot1.pem", "cloud-https.pem"}
+    for cert in (certs.router_cert, certs.client_cert("edge"), certs.client_cert("robot1"), certs.server_cert("cloud")):
         _openssl("verify", "-CAfile", str(certs.ca), str(cert))  # check=True: signed by the CA
     router = _openssl("x509", "-in", str(certs.router_cert), "-noout", "-text")
     for name in ROUTER_SANS:
@@ -28,29 +29,40 @@ def test_the_certificates_carry_the_names_and_uses_and_the_keys_are_private(tmp_
     assert "TLS Web Server Authentication" in router and "CA:FALSE" in router
     robot = _openssl("x509", "-in", str(certs.client_cert("robot1")), "-noout", "-subject", "-ext", "extendedKeyUsage")
     assert "CN = robot1" in robot and "TLS Web Client Authentication" in robot
+    https = _openssl("x509", "-in", str(certs.server_cert("cloud")), "-noout", "-text")
+    for name in ("cloud", *SERVER_SANS, "cloud.site-a"):
+        assert (f"IP Address:{name}" if name[0].isdigit() else f"DNS:{name}") in https
+    assert "DNS:zenoh" not in https  # a server certificate names its own service only
+    assert "TLS Web Server Authentication" in https and "TLS Web Client Authentication" not in https
     assert "CA:TRUE" in _openssl("x509", "-in", str(certs.ca), "-noout", "-ext", "basicConstraints")
     for key in tmp_path.glob("*.key"):
         assert stat.S_IMODE(key.stat().st_mode) == 0o600, key
 
 
 def test_it_is_idempotent_and_remakes_only_what_is_missing_or_wrong(tmp_path):
-    first = make_certs(tmp_path, clients=["edge"])
+    first = make_certs(tmp_path, clients=["edge"], servers=())
     ca = first.ca.read_bytes()
     router = first.router_cert.read_bytes()
-    assert make_certs(tmp_path, clients=["edge"]).made == ()
-    assert make_certs(tmp_path, clients=["edge", "robot2"]).made == ("robot2.pem",)
+    assert make_certs(tmp_path, clients=["edge"], servers=()).made == ()
+    assert make_certs(tmp_path, clients=["edge", "robot2"], servers=()).made == ("robot2.pem",)
     first.client_key("edge").unlink()
-    assert make_certs(tmp_path, clients=["edge"]).made == ("edge.pem",)  # a new key, so a new certificate
-    assert make_certs(tmp_path, clients=["edge"], router_names=(*ROUTER_SANS, "zenoh.site-a")).made == ("router.pem",)
+    assert make_certs(tmp_path, clients=["edge"], servers=()).made == ("edge.pem",)  # a new key: a new certificate
+    assert make_certs(tmp_path, clients=["edge"], servers=["edge"]).made == ("edge-https.pem",)
+    assert make_certs(tmp_path, clients=["edge"], servers=["edge"], server_names=["10.0.0.3"]).made == (
+        "edge-https.pem",)  # another name, so a new certificate
+    assert make_certs(tmp_path, clients=["edge"], servers=(),
+                      router_names=(*ROUTER_SANS, "zenoh.site-a")).made == ("router.pem",)
     assert first.ca.read_bytes() == ca and first.router_cert.read_bytes() != router
 
 
 def test_the_command(tmp_path, capsys):
     assert main(["--out", str(tmp_path), "--client", "robot1", "--san", "10.0.0.2"]) == 0
-    assert "made ca.pem, router.pem, robot1.pem" in capsys.readouterr().out
+    assert "made ca.pem, router.pem, robot1.pem, edge-https.pem, cloud-https.pem" in capsys.readouterr().out
     assert "IP Address:10.0.0.2" in _openssl("x509", "-in", str(tmp_path / "router.pem"), "-noout", "-ext",
                                              "subjectAltName")
     assert main(["--out", str(tmp_path), "--client", "robot1", "--san", "10.0.0.2"]) == 0
     assert "every certificate still valid" in capsys.readouterr().out
     assert main(["--out", str(tmp_path), "--client", "ca"]) == 1
     assert "must be a plain word" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path), "--client", "robot1", "--server", "edge-https"]) == 1
+    assert "server name 'edge-https'" in capsys.readouterr().err
