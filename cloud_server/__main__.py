@@ -54,6 +54,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     def run(settings: Any, args: argparse.Namespace) -> int | None:
         if args.engine != "ray":
             return None  # uvicorn, by serve()
+        if settings.tls_cert is not None or settings.admin_port is not None:
+            print("edgecloud-cloud: --engine ray serves plain HTTP on one port: EDGECLOUD_CLOUD_TLS_CERT and "
+                  "EDGECLOUD_CLOUD_ADMIN_PORT are for --engine uvicorn (put a TLS proxy in front of Ray Serve)",
+                  file=sys.stderr)
+            return 2
         try:
             from cloud_server.ray_main import run_on_ray
         except ImportError as exc:

@@ -2,7 +2,8 @@
 
 ``create_app(settings, predictor=None)`` builds the app; its lifespan loads and warms the shipped fp32 model
 (unless a predictor is passed in), starts the batcher and, when enabled, opens a Zenoh session that
-publishes the cloud's telemetry. Every request to ``/v1/infer`` needs ``Authorization: Bearer <token>``.
+publishes the cloud's telemetry. Every request to ``/v1/infer`` needs ``Authorization: Bearer <token>``. With
+``admin_port`` set, ``/metrics`` answers on that port only (:mod:`serving.admin`).
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ import contextlib
 import json
 import logging
 import os
-import secrets
 import socket
 import time
 from collections import deque
@@ -22,18 +22,22 @@ from typing import Any
 import numpy as np
 from fastapi import Depends, FastAPI, Request
 from fastapi.responses import Response
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import BaseModel, Field
 
 from cloud_server.settings import CloudSettings
 from perception.preprocess import decode_image
 from perception.runway import D_NORM, THETA_NORM
+from serving.admin import AdminSurface
+from serving.auth import BearerTokens, bearer_dependency
 from serving.batcher import DynamicBatcher
 from serving.body import IMAGE_BODY_OPENAPI, read_image
-from serving.errors import NotReady, Unauthorized, error_body, install_error_handlers
+from serving.errors import NotReady, error_body, install_error_handlers
 
-__all__ = ["CloudInferResponse", "create_app"]
+__all__ = ["ADMIN_PATHS", "CloudInferResponse", "create_app"]
+
+#: The cloud's admin surface: what moves to ``admin_port`` when it is set.
+ADMIN_PATHS = ("/metrics",)
 
 log = logging.getLogger(__name__)
 
@@ -86,19 +90,6 @@ class _Metrics:
         self.depth = Gauge("edgecloud_cloud_queue_depth", "requests waiting", registry=r)
 
 
-def _bearer(settings: CloudSettings):  # noqa: ANN202 - a FastAPI dependency factory
-    """The bearer-token check, declared through ``HTTPBearer`` so the OpenAPI schema documents it; a missing
-    or wrong token is our JSON 401, compared in constant time."""
-    expected = settings.token.get_secret_value().encode()
-    scheme = HTTPBearer(auto_error=False, description="the cloud's token (EDGECLOUD_CLOUD_TOKEN)")
-
-    async def check(creds: HTTPAuthorizationCredentials | None = Depends(scheme)) -> None:  # noqa: B008
-        if creds is None or not secrets.compare_digest(creds.credentials.strip().encode(), expected):
-            raise Unauthorized()
-
-    return check
-
-
 def create_app(settings: CloudSettings, *, predictor: Any = None) -> FastAPI:
     """The cloud app. ``predictor`` (a :class:`perception.predictor.Predictor`) replaces the shipped model."""
     metrics = _Metrics()
@@ -140,7 +131,9 @@ def create_app(settings: CloudSettings, *, predictor: Any = None) -> FastAPI:
     install_error_handlers(app)
     app.state.settings = settings
     app.state.metrics = metrics
-    auth = _bearer(settings)
+    auth = bearer_dependency(BearerTokens({"edge": settings.token}), "the cloud's token (EDGECLOUD_CLOUD_TOKEN)")
+    if settings.admin_port is not None:
+        app.add_middleware(AdminSurface, admin_port=settings.admin_port, admin_paths=ADMIN_PATHS)
 
     @app.middleware("http")
     async def count(request: Request, call_next: Any) -> Response:

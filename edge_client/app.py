@@ -1,9 +1,13 @@
 """The edge service: the int8 ResNet-18 and the selector beside the robot, calling the cloud when it pays.
 
 ``create_app(settings, fast=None, cloud_client=None, calibration=None)`` builds the app. The lifespan loads
-and warms the int8 model, opens one ``httpx.AsyncClient`` to the cloud (explicit timeouts), starts the
-``c_slow`` prober and, when enabled, the Zenoh bridge (frames in, results and telemetry out); shutdown closes
-all of them.
+and warms the int8 model, opens one ``httpx.AsyncClient`` to the cloud (explicit timeouts; over HTTPS it checks
+the cloud's certificate against ``cloud_ca``), starts the ``c_slow`` prober and, when enabled, the Zenoh bridge
+(frames in, results and telemetry out); shutdown closes all of them.
+
+With ``robot_tokens_file`` set, ``POST /v1/infer`` needs a robot's bearer token; with ``admin_port`` set, the
+admin surface (``/metrics``, ``/v1/telemetry``, ``/v1/selector/*``) answers on that port only
+(:mod:`serving.admin`). ``/healthz`` and ``/readyz`` stay open.
 """
 
 from __future__ import annotations
@@ -14,20 +18,21 @@ import contextlib
 import io
 import json
 import logging
-import secrets
 import time
+import urllib.parse
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.responses import Response
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 from edge_client.cloud import CloudClient
 from edge_client.schema import EdgeResult, Overrides
 from edge_client.service import EdgeService
 from edge_client.settings import EdgeSettings
+from serving.admin import AdminSurface
+from serving.auth import BearerTokens, bearer_dependency
 from serving.body import IMAGE_BODY_OPENAPI, read_image
 from serving.errors import (
     NotFound,
@@ -36,14 +41,18 @@ from serving.errors import (
     error_body,
     install_error_handlers,
 )
+from serving.http import ca_context
 
-__all__ = ["create_app"]
+__all__ = ["ADMIN_PATHS", "create_app"]
+
+#: The edge's admin surface: what moves to ``admin_port`` when it is set.
+ADMIN_PATHS = ("/metrics", "/v1/telemetry", "/v1/selector/")
 
 log = logging.getLogger(__name__)
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     s: {"description": d, "content": {"application/json": {"example": error_body(s, c, d)}}}
-    for s, c, d in [(401, "unauthorized", "missing or invalid admin token"),
+    for s, c, d in [(401, "unauthorized", "missing or invalid bearer token (a robot's; the admin token to reset)"),
                     (404, "not_found", "online learning is off"),
                     (413, "payload_too_large", "body or image too large"),
                     (415, "unsupported_media_type", "not PNG or JPEG"),
@@ -61,6 +70,8 @@ class _Metrics:
         self.slow_calls = Counter("edgecloud_edge_slow_calls", "cloud calls the policy chose", registry=r)
         self.rejected = Counter("edgecloud_edge_rejected", "HTTP requests refused with 503: too many in flight",
                                 registry=r)
+        self.unauthorized = Counter("edgecloud_edge_unauthorized", "HTTP requests refused with 401: no valid "
+                                    "bearer token", registry=r)
         self.in_flight = Gauge("edgecloud_edge_http_in_flight", "HTTP frame requests admitted", registry=r)
         self.waiting = Gauge("edgecloud_edge_http_waiting", "HTTP frame requests waiting for a slot", registry=r)
         self.fallbacks = Counter("edgecloud_edge_fallbacks", "cloud failures answered with the fast model",
@@ -211,7 +222,8 @@ class AdmissionGate:
 def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudClient | None = None,
                calibration: Any = None) -> FastAPI:
     metrics = _Metrics()
-    state: dict[str, Any] = {"ready": False, "in_flight": 0, "waiting": 0, "rejected": 0}
+    state: dict[str, Any] = {"ready": False, "in_flight": 0, "waiting": 0, "rejected": 0, "unauthorized": 0}
+    robots = None if settings.robot_tokens is None else BearerTokens(settings.robot_tokens)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -226,9 +238,11 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
         await asyncio.to_thread(pred.warmup)
         cal = calibration or Calibration.load(settings.calibration or (settings.assets or ASSETS)
                                               / "selector_calibration.json")
+        _warn_open_surfaces(settings, robots)
         client = cloud_client or CloudClient(settings.cloud_url, settings.cloud_token.get_secret_value(),
                                              connect_timeout=settings.connect_timeout_s,
-                                             read_timeout=settings.read_timeout_s)
+                                             read_timeout=settings.read_timeout_s,
+                                             verify=ca_context(settings.cloud_ca))
         service = EdgeService(settings, pred, client, cal)
         await service.start(await asyncio.to_thread(_sample_frame))
         state.update(service=service, ready=True)
@@ -239,8 +253,10 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
             bridge = ZenohBridge(settings, service, metrics)
             await bridge.start()
         state["bridge"] = bridge
-        log.info("edge ready: policy %s, estimator %s, lambda %g, cloud %s", settings.policy, settings.estimator,
-                 settings.lam, settings.cloud_url)
+        log.info("edge ready: policy %s, estimator %s, lambda %g, cloud %s, %s robot tokens, admin surface on %s",
+                 settings.policy, settings.estimator, settings.lam, settings.cloud_url,
+                 "no" if robots is None else len(robots),
+                 "the main port" if settings.admin_port is None else f"port {settings.admin_port}")
         try:
             yield
         finally:
@@ -257,6 +273,8 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     app.add_middleware(AdmissionGate, state=state, limit=settings.max_in_flight, on_refusal=metrics.rejected.inc,
                        drain_limit=settings.max_body_bytes, wait_s=settings.admission_wait_s,
                        max_waiting=settings.max_waiting)
+    if settings.admin_port is not None:  # outermost: a path on the wrong port costs nothing more
+        app.add_middleware(AdminSurface, admin_port=settings.admin_port, admin_paths=ADMIN_PATHS)
     app.state.metrics = metrics
     app.state.state = state
 
@@ -265,7 +283,15 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
             raise NotReady("model not loaded")
         return state["service"]
 
-    @app.post("/v1/infer", response_model=EdgeResult, responses=_ERRORS, openapi_extra=IMAGE_BODY_OPENAPI)
+    def refused() -> None:
+        state["unauthorized"] += 1
+        metrics.unauthorized.inc()
+
+    robot_auth = [] if robots is None else [Depends(bearer_dependency(
+        robots, "a robot's token (EDGECLOUD_EDGE_ROBOT_TOKENS_FILE)", on_refusal=refused))]
+
+    @app.post("/v1/infer", response_model=EdgeResult, responses=_ERRORS, openapi_extra=IMAGE_BODY_OPENAPI,
+              dependencies=robot_auth)
     async def infer(
         request: Request,
         overrides: Annotated[Overrides, Query()],
@@ -299,7 +325,8 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
         """The edge's telemetry (the same JSON as on Zenoh)."""
         out = service().telemetry()
         out["http"] = {"in_flight": state["in_flight"], "waiting": state["waiting"], "rejected": state["rejected"],
-                       "max_in_flight": settings.max_in_flight, "max_waiting": settings.max_waiting,
+                       "unauthorized": state["unauthorized"], "max_in_flight": settings.max_in_flight,
+                       "max_waiting": settings.max_waiting,
                        "admission_wait_s": settings.admission_wait_s}
         if state.get("bridge") is not None:
             out["zenoh"] = state["bridge"].telemetry()
@@ -325,8 +352,12 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
                 metrics.drift_alarm_time.set(alarm["time"] if alarm else 0)
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
-    admin = settings.admin_token.get_secret_value().encode() if settings.admin_token is not None else None
-    bearer = HTTPBearer(auto_error=False, description="the edge's admin token (EDGECLOUD_EDGE_ADMIN_TOKEN)")
+    async def no_admin_token() -> str:
+        raise Unauthorized("the admin endpoints need EDGECLOUD_EDGE_ADMIN_TOKEN to be set")
+
+    admin = no_admin_token if settings.admin_token is None else bearer_dependency(
+        BearerTokens({"admin": settings.admin_token}), "the edge's admin token (EDGECLOUD_EDGE_ADMIN_TOKEN)",
+        on_refusal=refused)
 
     def learner() -> Any:
         svc = service()
@@ -341,14 +372,27 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
         return out
 
     @app.post("/v1/selector/reset", responses={401: _ERRORS[401], 404: _ERRORS[404]})
-    async def selector_reset(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> dict[str, Any]:  # noqa: B008
+    async def selector_reset(_: str = Depends(admin)) -> dict[str, Any]:  # noqa: B008
         """Forget what was learned (back to the shipped table) and clear the drift alarm. Needs the admin token."""
-        if admin is None:
-            raise Unauthorized("the admin endpoints need EDGECLOUD_EDGE_ADMIN_TOKEN to be set")
-        if creds is None or not secrets.compare_digest(creds.credentials.strip().encode(), admin):
-            raise Unauthorized()
         ln = learner()
         ln.reset()
         return {"status": "reset", "version": ln.online.version}
 
     return app
+
+
+def _warn_open_surfaces(settings: EdgeSettings, robots: BearerTokens | None) -> None:
+    """Say at start what anyone who reaches the edge may do, and where a token travels in clear."""
+    if robots is None:
+        log.warning("no robot tokens (EDGECLOUD_EDGE_ROBOT_TOKENS_FILE unset): POST /v1/infer answers anyone who "
+                    "reaches %s:%d, and spends the cloud's budget for them", settings.host, settings.port)
+    elif settings.admin_port is None:
+        log.warning("/metrics, /v1/telemetry and /v1/selector/table answer anyone on port %d; "
+                    "EDGECLOUD_EDGE_ADMIN_PORT moves them to a port of their own", settings.port)
+    url = urllib.parse.urlsplit(settings.cloud_url)
+    if url.scheme == "http":
+        if url.hostname not in ("127.0.0.1", "localhost", "::1"):
+            log.warning("the cloud token travels in clear HTTP to %s: serve the cloud over HTTPS "
+                        "(EDGECLOUD_CLOUD_TLS_CERT) and give the edge its CA (EDGECLOUD_EDGE_CLOUD_CA)", url.hostname)
+        if settings.cloud_ca is not None:
+            log.warning("EDGECLOUD_EDGE_CLOUD_CA is set but the cloud URL is plain HTTP: nothing is verified")

@@ -8,10 +8,11 @@ import socket
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, FilePath, PrivateAttr, SecretStr, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from selector.policies import ServingEstimator, ServingPolicy
+from serving.auth import TokenFileError, read_token_file
 from serving.settings import ServiceSettings
 
 __all__ = ["DEFAULT_LAM", "EdgeSettings"]
@@ -38,6 +39,11 @@ class EdgeSettings(ServiceSettings):
     port: int = Field(8000, ge=1, le=65535)
     cloud_url: str = "http://127.0.0.1:8001"
     cloud_token: SecretStr = Field(..., description="the cloud's bearer token; never logged")
+    cloud_ca: FilePath | None = Field(None, description="CA bundle (PEM) that the cloud's HTTPS certificate must be "
+                                      "signed by (make certs: certs/ca.pem); unset: the system's CAs")
+    robot_tokens_file: FilePath | None = Field(None, description="file of robot_id:token lines: POST /v1/infer "
+                                               "then needs one of the tokens as a bearer token; unset: open to "
+                                               "anyone (a warning at start)")
     connect_timeout_s: float = Field(0.5, gt=0, le=60)
     read_timeout_s: float = Field(2.0, gt=0, le=600)
     breaker_failures: int = Field(3, ge=1, description="consecutive failures that open the circuit")
@@ -98,6 +104,8 @@ class EdgeSettings(ServiceSettings):
                                     "a slot, its body unread, before its 503 (0: refused at once)")
     max_waiting: int = Field(256, ge=0, description="requests waiting for a slot at once; more get a 503 at once")
 
+    _robot_tokens: dict[str, SecretStr] | None = PrivateAttr(None)
+
     @field_validator("lam")
     @classmethod
     def _finite(cls, v: float) -> float:
@@ -105,6 +113,20 @@ class EdgeSettings(ServiceSettings):
             raise ValueError("lam must be finite")
         return v
 
+
+    @model_validator(mode="after")
+    def _read_robot_tokens(self) -> EdgeSettings:
+        if self.robot_tokens_file is not None:
+            try:
+                self._robot_tokens = read_token_file(self.robot_tokens_file)
+            except TokenFileError as exc:
+                raise ValueError(f"robot_tokens_file (EDGECLOUD_EDGE_ROBOT_TOKENS_FILE): {exc}") from None
+        return self
+
+    @property
+    def robot_tokens(self) -> dict[str, SecretStr] | None:
+        """The robots' tokens by robot id, read from :attr:`robot_tokens_file` (``None``: not set)."""
+        return self._robot_tokens
 
     @field_validator("name", "fleet_group")
     @classmethod

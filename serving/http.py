@@ -15,17 +15,25 @@ milliseconds on any link idle for about 5 s. The rules here remove it:
 
 from __future__ import annotations
 
+import os
+import ssl
 from typing import Any
 
 import httpx
 
-__all__ = ["CLIENT_KEEPALIVE_EXPIRY_S", "SERVER_KEEP_ALIVE_S", "STALE_CONNECTION_ERRORS", "client_limits",
-           "post_retrying_stale"]
+__all__ = ["CLIENT_KEEPALIVE_EXPIRY_S", "SERVER_KEEP_ALIVE_S", "STALE_CONNECTION_ERRORS", "ca_context",
+           "client_limits", "post_retrying_stale"]
 
 SERVER_KEEP_ALIVE_S = 75.0
 CLIENT_KEEPALIVE_EXPIRY_S = 30.0
 STALE_CONNECTION_ERRORS: tuple[type[Exception], ...] = (httpx.RemoteProtocolError, httpx.ReadError,
                                                         httpx.WriteError)
+
+
+def ca_context(ca: str | os.PathLike[str] | None) -> ssl.SSLContext | bool:
+    """httpx's ``verify`` for a client of our HTTPS services: a context that trusts the CA bundle ``ca`` (PEM; it
+    checks the server's name too), or ``True`` (the system's CAs, or ``SSL_CERT_FILE``) when ``ca`` is None."""
+    return True if ca is None else ssl.create_default_context(cafile=os.fspath(ca))
 
 
 def client_limits(max_connections: int, max_keepalive: int | None = None) -> httpx.Limits:

@@ -1,13 +1,13 @@
-"""What the two services' settings share: the listener, the HTTP server's keep-alive, the model assets, the
-input limits, Zenoh (and its links' security) and the log level. Each service adds its own fields and its
-environment prefix."""
+"""What the two services' settings share: the listener (and its HTTPS), the admin port, the HTTP server's
+keep-alive, the model assets, the input limits, Zenoh (and its links' security) and the log level. Each service
+adds its own fields and its environment prefix."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import Field, FilePath, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from serving.http import SERVER_KEEP_ALIVE_S
@@ -22,6 +22,13 @@ class ServiceSettings(BaseSettings):
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535)
+    tls_cert: FilePath | None = Field(None, description="serve HTTPS with this certificate (PEM; make certs: "
+                                      "certs/<service>-https.pem); unset: plain HTTP")
+    tls_key: FilePath | None = Field(None, description="the private key (PEM) of tls_cert")
+    admin_port: int | None = Field(None, ge=1, le=65535, description="serve the admin surface (/metrics; on the "
+                                   "edge also /v1/telemetry and /v1/selector/*) on this port only, and not on "
+                                   "port; unset: every path on port")
+    admin_host: str | None = Field(None, description="bind address of admin_port (default: host)")
     keep_alive_s: float = Field(SERVER_KEEP_ALIVE_S, gt=0, le=3600,
                                 description="how long an idle HTTP connection stays open; longer than every "
                                 "client pool's expiry, so that no client sends on a connection being closed")
@@ -57,6 +64,19 @@ class ServiceSettings(BaseSettings):
         if v not in ("peer", "client", "router"):
             raise ValueError("zenoh_mode must be peer, client or router")
         return v
+
+    @model_validator(mode="after")
+    def _listeners(self) -> ServiceSettings:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together: set both for HTTPS, or neither")
+        if self.admin_port is not None and self.admin_port == self.port:
+            raise ValueError("admin_port must differ from port")
+        return self
+
+    @property
+    def scheme(self) -> str:
+        """``https`` when this service serves TLS, else ``http``."""
+        return "http" if self.tls_cert is None else "https"
 
     @model_validator(mode="after")
     def _zenoh_security(self) -> ServiceSettings:
