@@ -284,6 +284,11 @@ class EdgeService:
         weights = RewardWeights.from_lambda(o.lam if o.lam is not None else s.lam)
         c_slow = self.c_slow()
         decision = policy.decide(fp.vector, c_slow, weights, scores=fp.scores or None)
+        if not decision.use_slow and not math.isfinite(c_slow):
+            # the record says why the tier is down: refused, timeout, tls (a certificate the CA did not sign), ...
+            failure = self.tracker.snapshot(time.monotonic()).last_failure
+            if failure is not None:
+                decision = replace(decision, reason=f"{decision.reason}; the last cloud call failed: {failure}")
         if decision.use_slow and self.cloud_in_flight >= s.cloud_max_in_flight:
             # shed the cloud path before anything is refused: the fast tier answers what the cloud cannot take
             self.stats.shed += 1
