@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import functools
 import math
+import os
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -33,6 +34,8 @@ from edge_client.settings import DEFAULT_LAM
 __all__ = ["main"]
 
 POLICIES = ("fast", "slow", "random", "selector:empirical", "selector:dnn_bound")
+#: where a run against an edge that takes robot tokens finds its token (not a flag: ps shows flags)
+ROBOT_TOKEN_ENV = "EDGECLOUD_ROBOT_TOKEN"
 
 
 def _policy_params(spec: str, lam: float) -> dict[str, str]:
@@ -72,6 +75,9 @@ def _target_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--token", help="the cloud's bearer token (or EDGECLOUD_CLOUD_TOKEN)")
     p.add_argument("--logs", default=None, help="folder for the services' logs when started here (default: OUT/logs)")
     p.add_argument("--timeout", type=_positive(float), default=30.0, help="seconds per request")
+    p.add_argument("--ca", type=Path, default=None, help="CA bundle (PEM) of services that serve HTTPS (make "
+                   "certs: certs/ca.pem); sets SSL_CERT_FILE, which every HTTP client of the run trusts. An edge "
+                   "that takes robot tokens gets the one in the environment variable " + ROBOT_TOKEN_ENV)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -475,9 +481,11 @@ def cmd_run(args: argparse.Namespace) -> int:
                 raise ValueError(f"the edge cannot serve {name}: {reason}")
             print(f"{name} left out: {reason}", file=sys.stderr)
             del main_params[name]
+        robot = os.environ.get(ROBOT_TOKEN_ENV)
         runs, y_slow, server_ms = live_runs(edge, cloud, token, frames.frames, load, {**main_params, **sweep_params},
                                             warmup=args.warmup, timeout=args.timeout, quiet=args.quiet,
-                                            session=getattr(args, "session", None))
+                                            session=getattr(args, "session", None),
+                                            headers={"authorization": f"Bearer {robot}"} if robot else None)
     weights = RewardWeights(alpha=args.alpha, beta=args.lam * args.alpha)
     lam_of = {k: float(p["lam"]) for k, p in sweep_params.items()}
     # Theorem 1: scored against ground truth (the oracle knows it); Lemma 1: against the slow reference pass
@@ -699,6 +707,11 @@ def cmd_testbed(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "ca", None) is not None:
+        if not args.ca.is_file():
+            print(f"edgecloud-loadtest: error: --ca {args.ca}: no such file", file=sys.stderr)
+            return 2
+        os.environ["SSL_CERT_FILE"] = str(args.ca)  # httpx's default verify reads it (and so do the services here)
     try:
         if args.command == "testbed":
             return cmd_testbed(args)

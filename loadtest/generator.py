@@ -194,6 +194,7 @@ class _Run:
     url: str
     frames: Sequence[Frame]
     params: Mapping[str, str]
+    headers: Mapping[str, str] = field(default_factory=dict)
     records: list[Record] = field(default_factory=list)
     t0: float = 0.0
 
@@ -204,7 +205,7 @@ class _Run:
         t = time.perf_counter()
         try:
             r, rec.resent = await post_retrying_stale(client, self.url, content=f.data, params=self.params,
-                                                      headers={"content-type": f.content_type})
+                                                      headers={"content-type": f.content_type, **self.headers})
             rec.latency_s = time.perf_counter() - t
             rec.status = r.status_code
             if r.status_code == 200:
@@ -259,13 +260,14 @@ async def run_load(
     timeout: float = 30.0,
     on_done: Callable[[Record], None] | None = None,
     origin: float | None = None,
+    headers: Mapping[str, str] | None = None,
 ) -> list[Record]:
     """Drive ``url`` (the edge's ``/v1/infer``) with ``frames`` under ``load``; records in sequence order.
 
     ``params`` are the query string (``policy``, ``estimator``, ``lam``). ``client`` is an
     ``httpx.AsyncClient`` (one is made, and closed, if not given). ``on_done`` is called per record (a
     progress bar). ``origin`` is the ``time.perf_counter()`` value the records' times count from (default:
-    the start of the run).
+    the start of the run). ``headers`` go with every request (a robot's ``Authorization``).
     """
     import httpx
 
@@ -276,7 +278,7 @@ async def run_load(
         conns = load.concurrency if load.mode == "closed" and load.concurrency is not None else 512
         client = httpx.AsyncClient(timeout=httpx.Timeout(timeout, connect=min(5.0, timeout)),
                                    limits=client_limits(conns))
-    state = _Run(run, url, frames, dict(params or {}))
+    state = _Run(run, url, frames, dict(params or {}), dict(headers or {}))
 
     async def one(seq: int, scheduled: float) -> None:
         rec = await state.one(client, seq, scheduled)

@@ -21,11 +21,11 @@ def progress(total: int | None, desc: str, quiet: bool) -> Any:
 
 def live_runs(edge: str, cloud: str, token: str, frames: Sequence[Any], load: Any, runs: dict[str, dict[str, str]],
               *, warmup: int = 5, timeout: float = 30.0, quiet: bool = False,
-              session: Any = None) -> tuple[dict[str, list[Any]], Any, Any]:
+              session: Any = None, headers: dict[str, str] | None = None) -> tuple[dict[str, list[Any]], Any, Any]:
     """The slow reference pass against ``cloud``, then one run of ``frames`` through ``edge`` per entry of
     ``runs`` (name -> query parameters), each after ``warmup`` unrecorded requests of the same policy.
     With a Zenoh ``session``, the runs go through the edge's frame stream instead of HTTP (one robot name
-    per run)."""
+    per run). ``headers`` go with every HTTP request to the edge (a robot's token)."""
     from loadtest.generator import Load, run_load
     from loadtest.reference import slow_reference
 
@@ -34,7 +34,7 @@ def live_runs(edge: str, cloud: str, token: str, frames: Sequence[Any], load: An
     for name, params in runs.items():
         if warmup > 0:  # the same policy, unrecorded: connections open, c_slow fresh
             asyncio.run(run_load(f"{edge}/v1/infer", frames, Load.closed(1, count=warmup), params=params,
-                                 timeout=timeout))
+                                 timeout=timeout, headers=headers))
         bar = progress(load.count, name, quiet)
         t = time.perf_counter()
         if session is not None:
@@ -45,7 +45,8 @@ def live_runs(edge: str, cloud: str, token: str, frames: Sequence[Any], load: An
                                                    answer_timeout=timeout))
         else:
             out[name] = asyncio.run(run_load(f"{edge}/v1/infer", frames, load, run=name, params=params,
-                                             timeout=timeout, on_done=lambda _r: bar.update()))  # noqa: B023
+                                             timeout=timeout, on_done=lambda _r: bar.update(),  # noqa: B023
+                                             headers=headers))
         bar.close()
         ok = sum(r.ok for r in out[name])
         print(f"{name}: {ok}/{len(out[name])} answered in {time.perf_counter() - t:.1f} s", file=sys.stderr)
@@ -54,10 +55,12 @@ def live_runs(edge: str, cloud: str, token: str, frames: Sequence[Any], load: An
 
 def unservable(edge: str, runs: dict[str, dict[str, str]], *, timeout: float = 10.0) -> dict[str, str]:
     """The runs whose selector estimator the edge's calibration cannot serve (name -> the edge's reason), read
-    from its telemetry; empty for an edge that does not report its estimators."""
+    from its telemetry; empty for an edge that does not report its estimators, or reports them elsewhere."""
     import httpx
 
     r = httpx.get(f"{edge}/v1/telemetry", timeout=timeout)
+    if r.status_code == 404:  # its telemetry answers on its admin port (EDGECLOUD_EDGE_ADMIN_PORT)
+        return {}
     r.raise_for_status()
     served = r.json().get("estimators") or {}
     out: dict[str, str] = {}

@@ -140,3 +140,19 @@ def test_a_record_reads_the_edge_answer_and_round_trips_through_a_csv_row():
     inf = Record("selector", 1, 0, 0.0, 0.0, 0.05, 200)
     parse_answer(inf, answer("fast", c_slow=None))  # the edge sends null for an infinite c_slow
     assert inf.c_slow is None
+
+
+def test_the_headers_go_with_every_request_beside_the_content_type():
+    seen: list[tuple[str | None, str | None]] = []
+
+    def edge(request: httpx.Request) -> httpx.Response:
+        seen.append((request.headers.get("authorization"), request.headers.get("content-type")))
+        return httpx.Response(200, json=answer("fast"))
+
+    async def go() -> list[Record]:
+        async with httpx.AsyncClient(transport=httpx.MockTransport(edge)) as c:
+            return await run_load("http://edge/v1/infer", FRAMES, Load.closed(1, count=3), client=c,
+                                  headers={"authorization": "Bearer robot1-token"})
+
+    assert all(r.ok for r in asyncio.run(go()))
+    assert seen == [("Bearer robot1-token", f.content_type) for f in FRAMES[:3]]
