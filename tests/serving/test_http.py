@@ -4,6 +4,7 @@ arrives on it (what an idle timeout firing at that moment does), and the rules t
 from __future__ import annotations
 
 import asyncio
+import socket
 
 import httpx
 import pytest
@@ -88,11 +89,20 @@ def test_servers_keep_connections_longer_than_clients_pool_them(monkeypatch):
     assert CLIENT_KEEPALIVE_EXPIRY_S < SERVER_KEEP_ALIVE_S
     assert client_limits(4).keepalive_expiry == CLIENT_KEEPALIVE_EXPIRY_S
     seen: dict[str, object] = {}
-    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: seen.update(kw))
+
+    def run(self, sockets=None):  # what the server would serve, without serving it
+        seen.update(loop=self.config.loop, http=self.config.http, port=self.config.port,
+                    timeout_keep_alive=self.config.timeout_keep_alive, sockets=len(sockets or ()))
+        self.started = True
+
+    monkeypatch.setattr(uvicorn.Server, "run", run)
     monkeypatch.setenv("EDGECLOUD_EDGE_CLOUD_TOKEN", "t")
     monkeypatch.setattr("edge_client.app.create_app", lambda settings: object())
-    assert edge_main(["--port", "8123"]) == 0
-    assert seen["timeout_keep_alive"] == SERVER_KEEP_ALIVE_S and seen["port"] == 8123
+    with socket.socket() as s:  # a free port: the command binds it before serving
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert edge_main(["--port", str(port)]) == 0
+    assert seen["timeout_keep_alive"] == SERVER_KEEP_ALIVE_S and seen["port"] == port and seen["sockets"] == 1
     assert (seen["loop"], seen["http"]) == ("uvloop", "httptools")  # uvicorn[standard]
     monkeypatch.setenv("EDGECLOUD_EDGE_HTTP_STACK", "asyncio")
-    assert edge_main([]) == 0 and (seen["loop"], seen["http"]) == ("asyncio", "h11")
+    assert edge_main(["--port", str(port)]) == 0 and (seen["loop"], seen["http"]) == ("asyncio", "h11")
