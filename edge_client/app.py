@@ -25,6 +25,7 @@ from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.responses import Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 from edge_client.cloud import CloudClient
@@ -352,7 +353,10 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
                 metrics.drift_alarm_time.set(alarm["time"] if alarm else 0)
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
-    async def no_admin_token() -> str:
+    admin_scheme = HTTPBearer(auto_error=False, description="the edge's admin token (EDGECLOUD_EDGE_ADMIN_TOKEN)")
+
+    async def no_admin_token(creds: HTTPAuthorizationCredentials | None = Depends(admin_scheme)) -> str:  # noqa: B008
+        # declared like the token check, so the schema says this endpoint takes a bearer token either way
         raise Unauthorized("the admin endpoints need EDGECLOUD_EDGE_ADMIN_TOKEN to be set")
 
     admin = no_admin_token if settings.admin_token is None else bearer_dependency(
