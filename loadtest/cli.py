@@ -254,7 +254,35 @@ def build_parser() -> argparse.ArgumentParser:
                     help="every n-th robot asks for the slow model on every frame (0: none)")
     fl.add_argument("--no-faults", dest="faults", action="store_false", help="stream without the three faults")
     fl.add_argument("--out", type=Path, default=Path("runs/fleet"), help="folder for the report, CSV and logs")
+
+    tc = sub.add_parser("tls-cost", help="what TLS adds to the edge's cloud call and to the Zenoh frame stream, "
+                        "side by side with it off")
+    tc.add_argument("--requests", type=_positive(int), default=200, help="frames per side over HTTP (policy=slow)")
+    tc.add_argument("--messages", type=_positive(int), default=300, help="frames per side over Zenoh")
+    tc.add_argument("--block", type=_positive(int), default=20, help="requests per side before switching sides")
+    tc.add_argument("--skip", choices=("http", "zenoh"), help="leave one part out")
+    tc.add_argument("--out", type=Path, default=Path("runs/tls-cost"), help="folder for the JSON, certificates "
+                    "and logs")
     return p
+
+
+def cmd_tls_cost(args: argparse.Namespace) -> int:
+    from loadtest.stream import generated_stream
+    from loadtest.tls_cost import format_tls_cost, http_tls_cost, zenoh_tls_cost
+    from scenarios.report import write_json
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    frame = generated_stream(1, seed=5).frames[0].data
+    res: dict[str, Any] = {}
+    if args.skip != "http":
+        res["http"] = http_tls_cost(frame, logs=args.out / "logs", requests=args.requests, block=args.block)
+    if args.skip != "zenoh":
+        res["zenoh"] = zenoh_tls_cost(frame, certs_dir=args.out / "logs" / "certs", messages=args.messages,
+                                      block=args.block)
+    write_json(res, args.out / "tls_cost.json")
+    print(format_tls_cost(res))
+    print(f"\nwrote {args.out}/tls_cost.json")
+    return 0
 
 
 def cmd_fleet(args: argparse.Namespace) -> int:
@@ -723,6 +751,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_ray_scaling(args)
         if args.command == "fleet":
             return cmd_fleet(args)
+        if args.command == "tls-cost":
+            return cmd_tls_cost(args)
         return cmd_run(args) if args.command == "run" else cmd_throughput(args)
     except (ValueError, RuntimeError, TimeoutError, OSError) as exc:  # TestbedError is a RuntimeError
         print(f"edgecloud-loadtest: error: {exc}", file=sys.stderr)
