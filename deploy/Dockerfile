@@ -17,9 +17,9 @@ RUN python3 -m venv /opt/venv \
  && mkdir -p /app /runs && chown edgecloud:edgecloud /app /runs
 WORKDIR /app
 
-# The router needs the zenoh library and nothing else of the project.
+# The router needs the zenoh library and pydantic (SecretStr, for its password), nothing else of the project.
 FROM python AS zenoh
-RUN pip install eclipse-zenoh==1.10.2
+RUN pip install eclipse-zenoh==1.10.2 "pydantic>=2.7"
 COPY serving/__init__.py serving/zenoh_util.py serving/router.py serving/
 USER edgecloud
 EXPOSE 7447
