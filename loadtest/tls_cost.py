@@ -50,7 +50,6 @@ def http_tls_cost(frame: bytes, *, logs: str | Path, requests: int = 200, block:
     import httpx
 
     from serving.certs import make_certs
-    from serving.http import ca_context
     from serving.local import local_deployment
 
     logs = Path(logs)
@@ -60,9 +59,8 @@ def http_tls_cost(frame: bytes, *, logs: str | Path, requests: int = 200, block:
     with contextlib.ExitStack() as stack:
         plain = stack.enter_context(local_deployment(logs=logs / "plain"))
         tls = stack.enter_context(local_deployment(logs=logs / "tls", certs=certs))
-        sides = (("off", plain.edge_url, None), ("on", tls.edge_url, ca_context(certs.ca)))
-        clients = {name: stack.enter_context(httpx.Client(verify=v if v is not None else True, timeout=30.0))
-                   for name, _, v in sides}
+        sides = (("off", plain.edge_url, plain.verify), ("on", tls.edge_url, tls.verify))
+        clients = {name: stack.enter_context(httpx.Client(verify=verify, timeout=30.0)) for name, _, verify in sides}
         files = {"image": ("frame.png", frame, "image/png")}
         for name, url, _ in sides:  # warm both: the models, the pools, the cost probes
             for _ in range(5):
@@ -83,8 +81,8 @@ def http_tls_cost(frame: bytes, *, logs: str | Path, requests: int = 200, block:
                     out[f"cloud_{name}"].append(float(body["latency_ms"]["cloud_ms"]))
             done += n
         for _ in range(handshakes):  # a new connection per request: the handshake's own cost
-            for name, url, v in sides:
-                with httpx.Client(verify=v if v is not None else True, timeout=30.0) as c:
+            for name, url, verify in sides:
+                with httpx.Client(verify=verify, timeout=30.0) as c:
                     t = time.perf_counter()
                     c.get(f"{url}/healthz").raise_for_status()
                     out[f"connect_{name}"].append(1e3 * (time.perf_counter() - t))
@@ -132,7 +130,9 @@ def zenoh_tls_cost(payload: bytes, *, certs_dir: str | Path, messages: int = 300
 
             reply = caller.declare_subscriber(answer, answered)
             stack.callback(reply.undeclare)
-            sessions[name] = (caller.declare_publisher(ask), got)
+            frames = caller.declare_publisher(ask)
+            stack.callback(frames.undeclare)
+            sessions[name] = (frames, got)
 
         def round_trip(name: str) -> float:
             pub, got = sessions[name]
@@ -158,8 +158,6 @@ def zenoh_tls_cost(payload: bytes, *, certs_dir: str | Path, messages: int = 300
             for name in ("off", "on"):
                 times[name].extend(round_trip(name) for _ in range(n))
             done += n
-        for pub, _ in sessions.values():
-            pub.undeclare()
     return {"payload_bytes": len(payload), "messages_per_side": messages,
             "round_trip": _compare(times["off"], times["on"])}
 
