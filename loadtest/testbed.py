@@ -28,7 +28,10 @@ import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from serving.certs import SiteCerts
 
 __all__ = ["PREFIX", "Testbed", "TestbedError", "cleanup", "leftovers", "testbed"]
 
@@ -92,6 +95,8 @@ class Testbed:
     procs: list[subprocess.Popen[bytes]] = field(default_factory=list)
     cloud_env: dict[str, str] = field(default_factory=dict)
     logs: Path | None = None
+    #: the site's certificates when the services serve HTTPS (:meth:`start` with ``certs``); None: plain HTTP
+    certs: SiteCerts | None = None
 
     # names (interface names must stay under 16 characters)
     @property
@@ -115,19 +120,36 @@ class Testbed:
         return f"10.{octet}.{self.n}.{host}"
 
     @property
+    def addresses(self) -> tuple[str, ...]:
+        """The services' addresses, the names their HTTPS certificates must carry
+        (``make_certs(..., server_names=tb.addresses)``)."""
+        return self.ip("wan", 1), self.ip("mgmt", 2), self.ip("lan", 2)
+
+    @property
+    def scheme(self) -> str:
+        return "http" if self.certs is None else "https"
+
+    @property
     def cloud_wan_url(self) -> str:
         """The cloud as the edge sees it: across the shaped wan."""
-        return f"http://{self.ip('wan', 1)}:8001"
+        return f"{self.scheme}://{self.ip('wan', 1)}:8001"
 
     @property
     def cloud_url(self) -> str:
         """The cloud over the management link (readiness, reference pass)."""
-        return f"http://{self.ip('mgmt', 2)}:8001"
+        return f"{self.scheme}://{self.ip('mgmt', 2)}:8001"
 
     @property
     def edge_url(self) -> str:
         """The edge over the lan (the load generator's side)."""
-        return f"http://{self.ip('lan', 2)}:8000"
+        return f"{self.scheme}://{self.ip('lan', 2)}:8000"
+
+    @property
+    def verify(self) -> Any:
+        """httpx's ``verify`` for clients of the services (the site's CA when they serve HTTPS)."""
+        from serving.http import ca_context
+
+        return ca_context(None if self.certs is None else self.certs.ca)
 
     def _pair(self, a: str, a_ns: str | None, b: str, b_ns: str, a_ip: str, b_ip: str) -> None:
         _run("ip", "link", "add", a, "type", "veth", "peer", "name", b)
@@ -185,12 +207,47 @@ class Testbed:
         """Cut (``up=False``) or restore the wan, from the edge's side."""
         _run("ip", "netns", "exec", self.edge_ns, "ip", "link", "set", self.wan_edge, "up" if up else "down")
 
+    @contextlib.contextmanager
+    def capture(self, path: str | Path, *, port: int = 8001, timeout: float = 10.0) -> Iterator[Path]:
+        """Record every packet of TCP ``port`` on the wan (``tcpdump`` on the edge's end, whole packets) into
+        the pcap file ``path`` while the block runs: what an eavesdropper on the robot's radio link sees."""
+        import shutil
+
+        exe = shutil.which("tcpdump")
+        if exe is None:
+            raise TestbedError("tcpdump is not installed (apt-get install tcpdump)")
+        path = Path(path)
+        # --immediate-mode: packets are written as they come, none waits in a buffer when the capture stops
+        proc = subprocess.Popen(["ip", "netns", "exec", self.edge_ns, exe, "-i", self.wan_edge, "-s", "0", "-U",
+                                 "--immediate-mode", "-n", "-w", str(path), "tcp", "port", str(port)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        assert proc.stderr is not None
+        deadline = time.monotonic() + timeout
+        banner = b""
+        while b"listening on" not in banner:  # tcpdump says so once the capture is armed
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                raise TestbedError(f"tcpdump did not start: {(banner + proc.stderr.read()).decode(errors='replace')}")
+            banner += proc.stderr.read1(4096)
+        try:
+            yield path
+        finally:
+            proc.send_signal(signal.SIGINT)  # flushes and closes the file
+            try:
+                proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
     # -- the services ------------------------------------------------------------------------------------
 
     def start(self, *, logs: str | Path, edge_env: Mapping[str, str] | None = None,
               cloud_env: Mapping[str, str] | None = None, startup_timeout: float = 180.0,
-              log_level: str = "info") -> str:
-        """Start the cloud in its namespace, then the edge in its own; returns the cloud's token."""
+              log_level: str = "info", certs: SiteCerts | None = None) -> str:
+        """Start the cloud in its namespace, then the edge in its own; returns the cloud's token.
+
+        With ``certs`` (made with ``server_names=self.addresses``) both serve HTTPS with their ``cloud-https``
+        and ``edge-https`` certificates, and the edge verifies the cloud against the site's CA."""
         import secrets
         import sys
 
@@ -199,18 +256,26 @@ class Testbed:
         logs = Path(logs)
         logs.mkdir(parents=True, exist_ok=True)
         token = secrets.token_urlsafe(24)
+        self.certs = certs
+        tls_c: dict[str, str] = {}
+        tls_e: dict[str, str] = {}
+        if certs is not None:
+            tls_c = {"EDGECLOUD_CLOUD_TLS_CERT": str(certs.server_cert("cloud")),
+                     "EDGECLOUD_CLOUD_TLS_KEY": str(certs.server_key("cloud"))}
+            tls_e = {"EDGECLOUD_EDGE_TLS_CERT": str(certs.server_cert("edge")),
+                     "EDGECLOUD_EDGE_TLS_KEY": str(certs.server_key("edge")), "EDGECLOUD_EDGE_CLOUD_CA": str(certs.ca)}
         cenv = {"EDGECLOUD_CLOUD_TOKEN": token, "EDGECLOUD_CLOUD_HOST": "0.0.0.0", "EDGECLOUD_CLOUD_PORT": "8001",
-                "EDGECLOUD_CLOUD_LOG_LEVEL": log_level, **(cloud_env or {})}
+                "EDGECLOUD_CLOUD_LOG_LEVEL": log_level, **tls_c, **(cloud_env or {})}
         eenv = {"EDGECLOUD_EDGE_CLOUD_URL": self.cloud_wan_url, "EDGECLOUD_EDGE_CLOUD_TOKEN": token,
                 "EDGECLOUD_EDGE_HOST": "0.0.0.0", "EDGECLOUD_EDGE_PORT": "8000", "EDGECLOUD_EDGE_LOG_LEVEL": log_level,
-                **(edge_env or {})}
+                **tls_e, **(edge_env or {})}
         self.logs, self.cloud_env = logs, cenv
-        wait_ready(f"{self.cloud_url}/readyz", startup_timeout, self.start_cloud())
+        wait_ready(f"{self.cloud_url}/readyz", startup_timeout, self.start_cloud(), verify=self.verify)
         with open(logs / "edge.log", "ab") as log:  # the child keeps its own descriptor
             edge = subprocess.Popen(["ip", "netns", "exec", self.edge_ns, sys.executable, "-m", "edge_client"],
                                     env={**os.environ, **eenv}, stdout=log, stderr=subprocess.STDOUT)
         self.procs.append(edge)
-        wait_ready(f"{self.edge_url}/readyz", startup_timeout, edge)
+        wait_ready(f"{self.edge_url}/readyz", startup_timeout, edge, verify=self.verify)
         return token
 
     def start_cloud(self) -> subprocess.Popen[bytes]:

@@ -153,3 +153,98 @@ def test_the_services_run_in_their_namespaces_and_the_shaped_link_carries_the_cl
         procs = list(tb.procs)
     assert all(p.poll() is not None for p in procs)
     assert leftovers(tb.n) == {"namespaces": [], "links": []}
+
+
+def _markers(frame: bytes, *secrets_: str) -> dict[str, bytes]:
+    """What a plaintext edge-to-cloud call puts on the wire: the request line, the frame's bytes (its PNG
+    signature and a run from its middle), the answer's JSON, the cloud's token in the Authorization header."""
+    mid = len(frame) // 2
+    found = {"request line": b"POST /v1/infer", "PNG signature": b"\x89PNG\r\n\x1a\n",
+             "image bytes": frame[mid:mid + 48], "JSON answer": b'"model"', "Bearer": b"Bearer "}
+    found.update({f"secret {i}": s.encode() for i, s in enumerate(secrets_)})
+    return found
+
+
+def _tls_records(pcap: bytes) -> int:
+    """TLS application-data record headers (0x17 0x03 0x03) in a capture: the encrypted payload's frames."""
+    return pcap.count(b"\x17\x03\x03")
+
+
+@root
+@pytest.mark.model
+@pytest.mark.skipif(not __import__("shutil").which("tcpdump"), reason="needs tcpdump (apt-get install tcpdump)")
+def test_with_tls_a_capture_of_the_wan_holds_no_image_token_or_json_and_a_foreign_cloud_is_refused(tmp_path):
+    """The eavesdropper's view of the robot's radio link, plain then TLS. Plain HTTP is the control: the same
+    capture finds every marker in it, so the test can see plaintext where there is some."""
+    import httpx
+
+    from loadtest.stream import generated_stream
+    from serving.certs import make_certs
+
+    frames = [f.data for f in generated_stream(3, seed=3).frames]
+    ctype = {"content-type": "image/png"}
+
+    def offload(tb: _Testbed, headers: dict[str, str]) -> list[dict]:
+        with httpx.Client(verify=tb.verify, timeout=60) as c:
+            out = [c.post(f"{tb.edge_url}/v1/infer", params={"policy": "slow"}, content=f,
+                          headers={**ctype, **headers}) for f in frames]
+        assert all(r.status_code == 200 for r in out), [r.text[:200] for r in out]
+        return [r.json() for r in out]
+
+    with make_testbed() as tb:
+        token = tb.start(logs=tmp_path / "plain", log_level="debug")
+        with tb.capture(tmp_path / "plain.pcap") as pcap:
+            answers = offload(tb, {})
+        assert all(a["model"] == "slow" for a in answers), [a["degraded_reason"] for a in answers]
+        plain = pcap.read_bytes()
+        for name, marker in _markers(frames[0], token).items():
+            assert marker in plain, f"the plain-HTTP control capture lacks the {name}"
+
+    with make_testbed() as tb:
+        certs = make_certs(tmp_path / "certs", clients=(), servers=("edge", "cloud"), server_names=tb.addresses)
+        robot = "robot1-" + __import__("secrets").token_urlsafe(18)
+        tokens = tmp_path / "robot_tokens.txt"
+        tokens.write_text(f"robot1:{robot}\n")
+        tokens.chmod(0o600)
+        token = tb.start(logs=tmp_path / "tls", certs=certs, log_level="debug",
+                         edge_env={"EDGECLOUD_EDGE_ROBOT_TOKENS_FILE": str(tokens)})
+        assert tb.cloud_wan_url.startswith("https://")
+        with httpx.Client(verify=tb.verify, timeout=30) as c:
+            r = c.post(f"{tb.edge_url}/v1/infer", content=frames[0], headers=ctype)
+            assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized", r.text
+        with tb.capture(tmp_path / "tls.pcap") as pcap:
+            answers = offload(tb, {"authorization": f"Bearer {robot}"})
+        assert all(a["model"] == "slow" and not a["degraded"] for a in answers), [a["degraded_reason"] for a in answers]
+        sealed = pcap.read_bytes()
+        # the frames did cross the wan, encrypted: at least a frame's worth of TLS records
+        assert len(sealed) > sum(map(len, frames)) and _tls_records(sealed) >= len(frames), len(sealed)
+        for name, marker in _markers(frames[0], token, robot).items():
+            assert marker not in sealed, f"the TLS capture shows the {name} in plaintext"
+
+        # a cloud whose certificate another CA signed (an impostor on the wan): the edge refuses it
+        impostor = make_certs(tmp_path / "impostor", clients=(), servers=("cloud",), server_names=tb.addresses)
+        tb.kill_cloud()
+        tb.cloud_env.update({"EDGECLOUD_CLOUD_TLS_CERT": str(impostor.server_cert("cloud")),
+                             "EDGECLOUD_CLOUD_TLS_KEY": str(impostor.server_key("cloud"))})
+        from serving.http import ca_context
+        from serving.local import wait_ready
+
+        wait_ready(f"{tb.cloud_url}/readyz", 180, tb.start_cloud(), verify=ca_context(impostor.ca))
+        with httpx.Client(verify=tb.verify, timeout=30) as c:  # until the edge's probe has met the impostor
+            deadline = time.monotonic() + 120
+            while (tel := c.get(f"{tb.edge_url}/v1/telemetry").json())["c_slow"]["last_failure"] != "tls":
+                assert time.monotonic() < deadline, tel["c_slow"]
+                time.sleep(0.5)
+        refused = offload(tb, {"authorization": f"Bearer {robot}"})
+        # every frame is answered by the fast tier: a call fails the handshake (degraded, reason tls), or the
+        # edge's probe already did and the frame is decided locally, the record naming the failure
+        assert all(a["model"] == "fast" and a["slow"] is None for a in refused), refused
+        assert all(a["degraded_reason"].startswith("cloud tls: certificate verify failed") if a["degraded"]
+                   else a["decision"]["reason"].endswith("the last cloud call failed: tls") for a in refused), \
+            [(a["degraded_reason"], a["decision"]["reason"]) for a in refused]
+        with httpx.Client(verify=tb.verify, timeout=30) as c:
+            tel = c.get(f"{tb.edge_url}/v1/telemetry").json()
+        assert tel["c_slow"]["last_failure"] == "tls", tel["c_slow"]
+        assert tel["fallback_reasons"].get("tls", 0) == sum(a["degraded"] for a in refused), tel["fallback_reasons"]
+    logs = "".join(p.read_text(errors="replace") for p in (tmp_path / "tls").glob("*.log"))
+    assert "tls" in logs.lower() and token not in logs and robot not in logs
