@@ -228,7 +228,7 @@ class Testbed:
             if proc.poll() is not None or time.monotonic() > deadline:
                 proc.kill()
                 raise TestbedError(f"tcpdump did not start: {(banner + proc.stderr.read()).decode(errors='replace')}")
-            banner += proc.stderr.read1(4096)
+            banner += os.read(proc.stderr.fileno(), 4096)
         try:
             yield path
         finally:
