@@ -78,6 +78,9 @@ def _target_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ca", type=Path, default=None, help="CA bundle (PEM) of services that serve HTTPS (make "
                    "certs: certs/ca.pem); sets SSL_CERT_FILE, which every HTTP client of the run trusts. An edge "
                    "that takes robot tokens gets the one in the environment variable " + ROBOT_TOKEN_ENV)
+    p.add_argument("--robot-token-file", type=Path, default=None, metavar="PATH",
+                   help="a file of id:token lines (make certs: certs/robot-tokens.txt): the run presents the "
+                   f"first robot's token to the edge (instead of {ROBOT_TOKEN_ENV})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -740,6 +743,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"edgecloud-loadtest: error: --ca {args.ca}: no such file", file=sys.stderr)
             return 2
         os.environ["SSL_CERT_FILE"] = str(args.ca)  # httpx's default verify reads it (and so do the services here)
+    if getattr(args, "robot_token_file", None) is not None:
+        from serving.auth import TokenFileError, read_token_file
+
+        try:
+            token = next(iter(read_token_file(args.robot_token_file).values()))
+        except TokenFileError as exc:
+            print(f"edgecloud-loadtest: error: --robot-token-file {exc}", file=sys.stderr)
+            return 2
+        os.environ[ROBOT_TOKEN_ENV] = token.get_secret_value()  # what the run presents
     try:
         if args.command == "testbed":
             return cmd_testbed(args)

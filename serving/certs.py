@@ -15,10 +15,16 @@ writes into ``--out``:
     <server>-https.pem, .key  one per ``--server``: an HTTPS server certificate (the services' ``tls_cert``
                               and ``tls_key``), SANs the name (the compose service), localhost and 127.0.0.1
                               (``--server-san`` adds more)
+    robot-tokens.txt          ``id:token`` lines, one random token per ``--robot`` (default robot1): the
+                              edge's ``robot_tokens_file``, and what a load test presents
+                              (``edgecloud-loadtest --robot-token-file``)
 
-It is idempotent: the CA is made only when missing, and a certificate is kept while it is signed by that CA,
-matches its key, carries the names asked for and is valid for 30 more days; otherwise it is made again. Keys
-are EC P-256, written with mode 0600.
+It is idempotent: the CA is made only when missing, a robot keeps its token, and a certificate is kept while
+it is signed by that CA, matches its key, carries the names asked for and is valid for 30 more days;
+otherwise it is made again. Keys are EC P-256, written with mode 0600 (so is the token file). With
+``--group-readable`` the leaves' keys and the token file are 0640 (the CA's key stays 0600), for services
+that run as another user of the same group: docker-compose.yml gives its containers the group
+``EDGECLOUD_GID`` (``group_add``), as Debian's ``ssl-cert`` group shares keys with daemons.
 """
 
 from __future__ import annotations
@@ -35,7 +41,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["DEFAULT_CLIENTS", "DEFAULT_SERVERS", "ROUTER_SANS", "SERVER_SANS", "SiteCerts", "make_certs", "main"]
+__all__ = ["DEFAULT_CLIENTS", "DEFAULT_ROBOTS", "DEFAULT_SERVERS", "ROUTER_SANS", "SERVER_SANS", "SiteCerts",
+           "make_certs", "make_robot_tokens", "main"]
 
 #: Names a router is reached by here and in docker-compose.yml (its services zenoh, edge and cloud).
 ROUTER_SANS = ("localhost", "127.0.0.1", "zenoh", "edge", "cloud")
@@ -43,6 +50,8 @@ DEFAULT_CLIENTS = ("edge", "cloud", "robot1")
 #: The HTTPS servers: the services of docker-compose.yml, each also reached as localhost and 127.0.0.1 (by
 #: its healthcheck, and on one machine).
 DEFAULT_SERVERS = ("edge", "cloud")
+#: The robots that get an HTTP token in ``robot-tokens.txt``.
+DEFAULT_ROBOTS = ("robot1",)
 SERVER_SANS = ("localhost", "127.0.0.1")
 _RENEW_BEFORE_S = 30 * 24 * 3600
 
@@ -80,6 +89,11 @@ class SiteCerts:
 
     def server_key(self, name: str) -> Path:
         return self.folder / f"{name}-https.key"
+
+    @property
+    def robot_tokens(self) -> Path:
+        """The robots' ``id:token`` file (:func:`make_robot_tokens`)."""
+        return self.folder / "robot-tokens.txt"
 
 
 def _openssl(*args: str, input: bytes | None = None) -> subprocess.CompletedProcess[bytes]:
@@ -159,7 +173,8 @@ def _check_name(kind: str, name: str) -> None:
 
 def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_CLIENTS,
                router_names: Sequence[str] = ROUTER_SANS, servers: Sequence[str] = DEFAULT_SERVERS,
-               server_names: Sequence[str] = (), days: int = 825, ca_days: int = 3650) -> SiteCerts:
+               server_names: Sequence[str] = (), days: int = 825, ca_days: int = 3650,
+               group_readable: bool = False) -> SiteCerts:
     """Make (or keep) the CA, the router's certificate, one client certificate per name in ``clients`` and one
     HTTPS server certificate per name in ``servers`` (SANs: the name, localhost, 127.0.0.1, ``server_names``).
 
@@ -198,7 +213,28 @@ def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_
             if not _valid(cert, key, ca, sans):
                 _sign(tmp, ca, ca_key, cert, key, cn, sans, usage, days)
                 made.append(cert.name)
+            os.chmod(key, 0o640 if group_readable else 0o600)
     return SiteCerts(folder, tuple(clients), tuple(made), tuple(servers))
+
+
+def make_robot_tokens(path: str | os.PathLike[str], robots: Sequence[str], *,
+                      group_readable: bool = False) -> list[str]:
+    """Give every robot of ``robots`` without a line in the ``id:token`` file ``path`` a random token (32 url-safe
+    bytes); the others keep theirs. Returns the robots that got one. The file's mode is 0600 (0640 with
+    ``group_readable``)."""
+    path = Path(path)
+    for name in robots:
+        _check_name("robot", name)
+        if ":" in name:
+            raise ValueError(f"robot name {name!r} must not hold a colon (the file's lines are id:token)")
+    lines = path.read_text(encoding="utf-8").splitlines() if path.is_file() else []
+    have = {line.partition(":")[0].strip() for line in lines if line.strip() and not line.lstrip().startswith("#")}
+    new = [name for name in dict.fromkeys(robots) if name not in have]
+    if new:  # the lines already there are kept as they are (serving.auth checks the file where it is read)
+        lines += [f"{name}:{secrets.token_urlsafe(32)}" for name in new]
+        _write_private(path, ("\n".join(lines) + "\n").encode())
+    os.chmod(path, 0o640 if group_readable else 0o600)
+    return new
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -215,6 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
                    f"{' '.join(DEFAULT_SERVERS)}); its SANs are NAME, {', '.join(SERVER_SANS)}")
     p.add_argument("--server-san", action="append", default=[], metavar="NAME",
                    help="another DNS name or IP address of every HTTPS server (repeatable)")
+    p.add_argument("--robot", action="append", metavar="NAME",
+                   help="a robot that gets an HTTP token in robot-tokens.txt (repeatable; default "
+                   f"{' '.join(DEFAULT_ROBOTS)}); robots already there keep theirs")
+    p.add_argument("--group-readable", action="store_true",
+                   help="leaf keys mode 0640 instead of 0600, for containers that run as another user in your "
+                   "group (docker-compose.yml: EDGECLOUD_GID); the CA's key stays 0600")
     p.add_argument("--days", type=int, default=825, help="validity of the router's, clients' and servers' "
                    "certificates")
     return p
@@ -229,11 +271,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         certs = make_certs(args.out, clients=args.client or DEFAULT_CLIENTS,
                            router_names=(*ROUTER_SANS, *(s for s in args.san if s not in ROUTER_SANS)),
-                           servers=args.server or DEFAULT_SERVERS, server_names=args.server_san, days=args.days)
+                           servers=args.server or DEFAULT_SERVERS, server_names=args.server_san, days=args.days,
+                           group_readable=args.group_readable)
+        robots = make_robot_tokens(certs.robot_tokens, args.robot or DEFAULT_ROBOTS,
+                                   group_readable=args.group_readable)
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
         print(f"certs: error: {exc}", file=sys.stderr)
         return 1
-    print(f"{certs.folder}: " + (f"made {', '.join(certs.made)}" if certs.made else "every certificate still valid"))
+    print(f"{certs.folder}: " + (f"made {', '.join(certs.made)}" if certs.made else "every certificate still valid")
+          + (f"; new robot tokens for {', '.join(robots)} in {certs.robot_tokens.name}" if robots else ""))
     return 0
 
 

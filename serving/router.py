@@ -10,17 +10,29 @@ process at exit). The flags ``--listen``, ``--connect`` and the scouting ones ar
 compose file passes, so ``docker-compose.yml`` runs either this router's image or the official
 ``eclipse/zenoh`` one with the same command. The security flags are this router's own (``zenohd`` reads the
 same settings from a configuration file, ``-c``: ``transport/link/tls``, ``transport/auth/usrpwd``,
-``access_control``).
+``access_control``). ``--cfg KEY:VALUE`` is zenohd's too (a JSON5 value at a configuration path), so a compose
+file can configure TLS for either image:
+
+    edgecloud-zenoh-router --listen tls/0.0.0.0:7447 \
+        --cfg 'transport/link/tls/listen_certificate:"/certs/router.pem"' \
+        --cfg 'transport/link/tls/listen_private_key:"/certs/router.key"'
+
+The TLS paths given so (``listen_certificate``, ``listen_private_key``, ``root_ca_certificate``,
+``enable_mtls``) are the settings ``--tls-cert``, ``--tls-key``, ``--tls-root-ca`` and ``--tls-mtls`` set,
+checked the same way; any other key goes into the configuration as it is.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 from types import FrameType
+from typing import Any
 
 from serving.zenoh_util import (
     ZenohSettingError,
@@ -48,7 +60,47 @@ def build_parser() -> argparse.ArgumentParser:
                           help="scout for peers by UDP multicast on the local network")
     p.set_defaults(multicast=False)
     add_security_args(p, router=True)
+    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE", type=_cfg,
+                   help="zenohd's: a JSON5 VALUE at the configuration path KEY, such as "
+                        "'transport/link/tls/listen_certificate:\"/certs/router.pem\"' (repeatable)")
     return p
+
+
+#: ``--cfg`` keys that are settings of :class:`ZenohSettings` (checked like their flags), and their JSON types
+_CFG_SETTINGS: dict[str, tuple[str, type]] = {
+    "transport/link/tls/listen_certificate": ("tls_cert", str),
+    "transport/link/tls/listen_private_key": ("tls_key", str),
+    "transport/link/tls/root_ca_certificate": ("tls_root_ca", str),
+    "transport/link/tls/enable_mtls": ("tls_mtls", bool),
+}
+
+
+def _cfg(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition(":")
+    if not sep or not key.strip("/ ") or not value.strip():
+        raise argparse.ArgumentTypeError(f"{text!r} is not KEY:VALUE (a configuration path, a colon, a JSON5 "
+                                         "value, such as 'scouting/gossip/enabled:false')")
+    return key.strip("/ "), value
+
+
+def _cfg_settings(pairs: Sequence[tuple[str, str]]) -> tuple[dict[str, Any], list[tuple[str, str]]]:
+    """Split ``--cfg`` pairs into ZenohSettings keywords (the TLS ones, values parsed) and the rest."""
+    settings: dict[str, Any] = {}
+    rest = []
+    for key, value in pairs:
+        if key not in _CFG_SETTINGS:
+            rest.append((key, value))
+            continue
+        name, kind = _CFG_SETTINGS[key]
+        try:
+            parsed = json.loads(value)
+        except ValueError:
+            parsed = None
+        if not isinstance(parsed, kind):
+            raise ZenohSettingError(name, f"--cfg {key}: {value!r} is not a JSON {kind.__name__} "
+                                          "(a path is quoted: '\"/certs/router.pem\"')")
+        settings[name] = Path(parsed) if isinstance(parsed, str) else parsed
+    return settings, rest
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -60,12 +112,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                   "such as tcp/0.0.0.0:7447)", file=sys.stderr)
             return 2
     try:
+        from_cfg, extra = _cfg_settings(args.cfg)
+        security = security_from_args(args)
+        for name, value in from_cfg.items():
+            if security.get(name) not in (None, False) and security[name] != value:
+                raise ZenohSettingError(name, "given twice, by its flag and by --cfg, with different values")
         settings = ZenohSettings("router", connect=tuple(args.connect), listen=tuple(listen),
-                                 multicast_scouting=args.multicast, **security_from_args(args))
+                                 multicast_scouting=args.multicast, **{**security, **from_cfg})
         conf = make_config(settings)  # reads and checks the ACL file
     except ZenohSettingError as exc:
         print(f"edgecloud-zenoh-router: error: {exc.named(setting_flag(exc.setting))}", file=sys.stderr)
         return 2
+    for key, value in extra:
+        try:
+            conf.insert_json5(key, value)
+        except Exception as exc:  # zenoh's own error type: an unknown key or a value of the wrong type
+            print(f"edgecloud-zenoh-router: error: --cfg {key}:{value}: {exc}", file=sys.stderr)
+            return 2
     import zenoh
 
     stop = threading.Event()

@@ -23,11 +23,28 @@ from loadtest.cli import main
     (["drift", "--costs-ms", "3,x"], "two positive numbers"),
     (["drift", "--costs-ms", "3,-40"], "two positive numbers"),
     (["drift", "--costs-ms", "3,40", "--live"], "live edges measure their own costs"),
+    (["run", "--robot-token-file", "/nonexistent/tokens.txt"], "--robot-token-file /nonexistent/tokens.txt: cannot"),
 ])
 def test_bad_arguments_exit_2_with_a_message(argv, message, capsys, monkeypatch):
     monkeypatch.delenv("EDGECLOUD_CLOUD_TOKEN", raising=False)
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_robot_token_file_gives_the_run_its_first_robot_token(tmp_path, monkeypatch, capsys):
+    import os
+
+    from loadtest.cli import ROBOT_TOKEN_ENV
+
+    monkeypatch.setenv(ROBOT_TOKEN_ENV, "before")  # restored after the test, whatever main sets
+    tokens = tmp_path / "robot-tokens.txt"
+    tokens.write_text("robot7:tok-7\nrobot8:tok-8\n")
+    # a run that stops at its first check, after the token is read
+    assert main(["run", "--robot-token-file", str(tokens), "--warmup", "-1"]) == 2
+    assert os.environ[ROBOT_TOKEN_ENV] == "tok-7" and "tok-7" not in capsys.readouterr().err
+    tokens.write_text("robot7 tok-7\n")
+    assert main(["run", "--robot-token-file", str(tokens)]) == 2
+    assert "line 1: not 'id:token'" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv", [["run", "--frames", "0"], ["run", "--rate", "inf"], ["throughput", "--rates", "-3"]])

@@ -66,3 +66,26 @@ def test_the_command(tmp_path, capsys):
     assert "must be a plain word" in capsys.readouterr().err
     assert main(["--out", str(tmp_path), "--client", "robot1", "--server", "edge-https"]) == 1
     assert "server name 'edge-https'" in capsys.readouterr().err
+
+
+def test_group_readable_opens_the_leaf_keys_to_the_group_only_and_can_be_taken_back(tmp_path):
+    assert main(["--out", str(tmp_path), "--group-readable"]) == 0
+    modes = {k.name: stat.S_IMODE(k.stat().st_mode) for k in tmp_path.glob("*.key")}
+    assert modes.pop("ca.key") == 0o600 and set(modes.values()) == {0o640}, modes
+    assert main(["--out", str(tmp_path)]) == 0  # kept certificates, keys private again
+    assert {stat.S_IMODE(k.stat().st_mode) for k in tmp_path.glob("*.key")} == {0o600}
+
+
+def test_robot_tokens_are_made_once_per_robot_and_read_by_the_edge(tmp_path, capsys):
+    from serving.auth import read_token_file
+
+    assert main(["--out", str(tmp_path), "--robot", "robot1", "--robot", "robot2"]) == 0
+    assert "new robot tokens for robot1, robot2 in robot-tokens.txt" in capsys.readouterr().out
+    first = read_token_file(tmp_path / "robot-tokens.txt")
+    assert set(first) == {"robot1", "robot2"} and first["robot1"] != first["robot2"]
+    assert len(first["robot1"].get_secret_value()) >= 40
+    assert main(["--out", str(tmp_path), "--robot", "robot1", "--robot", "robot3"]) == 0
+    again = read_token_file(tmp_path / "robot-tokens.txt")
+    assert set(again) == {"robot1", "robot2", "robot3"} and again["robot1"] == first["robot1"]
+    assert stat.S_IMODE((tmp_path / "robot-tokens.txt").stat().st_mode) == 0o600
+    assert main(["--out", str(tmp_path), "--robot", "a:b"]) == 1 and "colon" in capsys.readouterr().err

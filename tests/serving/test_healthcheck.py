@@ -32,3 +32,12 @@ def test_ready_is_0_not_ready_or_unreachable_is_1(server, capsys):
     assert main([f"{server}/other"]) == 1
     assert main(["http://127.0.0.1:1/readyz"]) == 1  # nothing listens on port 1
     assert main([]) == 2 and "usage" in capsys.readouterr().err
+
+
+def test_the_service_mode_reads_the_port_of_its_settings(server, monkeypatch):
+    port = server.rsplit(":", 1)[1]
+    monkeypatch.delenv("EDGECLOUD_EDGE_TLS_CERT", raising=False)
+    monkeypatch.setenv("EDGECLOUD_EDGE_PORT", port)
+    assert main(["--service", "edge"]) == 0
+    monkeypatch.setenv("EDGECLOUD_EDGE_PORT", "1")
+    assert main(["--service", "edge"]) == 1

@@ -124,6 +124,23 @@ def test_the_healthcheck_checks_the_certificate_against_its_ca(cloud, certs, for
     assert healthcheck(["--ca", str(certs.ca)]) == 2
 
 
+def test_the_service_healthcheck_reads_the_settings_and_trusts_exactly_the_service_certificate(
+        cloud, certs, foreign, monkeypatch, capsys):
+    """``--service cloud``, what the images run: https from EDGECLOUD_CLOUD_TLS_CERT, that file the trust."""
+    monkeypatch.setenv("EDGECLOUD_CLOUD_PORT", str(cloud.port))
+    monkeypatch.setenv("EDGECLOUD_CLOUD_TLS_CERT", str(certs.server_cert("cloud")))
+    assert healthcheck(["--service", "cloud"]) == 0
+    monkeypatch.setenv("EDGECLOUD_CLOUD_TLS_CERT", str(foreign.server_cert("cloud")))  # not what it serves
+    assert healthcheck(["--service", "cloud"]) == 1 and "CERTIFICATE_VERIFY_FAILED" in capsys.readouterr().err
+    monkeypatch.delenv("EDGECLOUD_CLOUD_TLS_CERT")
+    assert healthcheck(["--service", "cloud"]) == 1  # plain HTTP to an HTTPS port
+    monkeypatch.setenv("EDGECLOUD_CLOUD_TLS_CERT", "/no/such.pem")
+    assert healthcheck(["--service", "cloud"]) == 2 and "No such file" in capsys.readouterr().err
+    monkeypatch.setenv("EDGECLOUD_CLOUD_PORT", "http")
+    assert healthcheck(["--service", "cloud"]) == 2 and "is not a port" in capsys.readouterr().err
+    assert healthcheck(["--service", "robot"]) == 2 and "unknown service" in capsys.readouterr().err
+
+
 def test_metrics_answer_on_the_admin_listener_only(cloud, certs):
     with httpx.Client(verify=ca_context(certs.ca), timeout=10) as c:
         admin, main = f"https://127.0.0.1:{cloud.admin_port}", f"https://127.0.0.1:{cloud.port}"
