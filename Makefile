@@ -50,10 +50,12 @@ rover: install
 	$(BIN)/edgecloud-rover --out runs/rover
 
 ## certs: a site CA, the Zenoh router's certificate (SANs localhost, 127.0.0.1, zenoh, edge, cloud), client
-## certificates (edge, cloud, robot1 unless CERT_ARGS names others) and the HTTPS certificates of the edge and the
-## cloud (edge-https.pem, cloud-https.pem) in $(CERTS_DIR)/; run again, it keeps what is valid
+## certificates (edge, cloud, robot1 unless CERT_ARGS names others), the HTTPS certificates of the edge and the
+## cloud (edge-https.pem, cloud-https.pem) and the robots' HTTP tokens (robot-tokens.txt) in $(CERTS_DIR)/, the
+## keys readable by your group (docker-compose.yml's containers get it: EDGECLOUD_GID); run again, it keeps what
+## is valid
 certs:
-	$(PYTHON) -m serving.certs --out $(CERTS_DIR) $(CERT_ARGS)
+	$(PYTHON) -m serving.certs --out $(CERTS_DIR) --group-readable $(CERT_ARGS)
 
 ## test: lint and type-check, then the default test suite (everything but the container stack)
 test: lint

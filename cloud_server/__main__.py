@@ -54,20 +54,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     def run(settings: Any, args: argparse.Namespace) -> int | None:
         if args.engine != "ray":
             return None  # uvicorn, by serve()
-        if settings.tls_cert is not None or settings.admin_port is not None:
-            print("edgecloud-cloud: --engine ray serves plain HTTP on one port: EDGECLOUD_CLOUD_TLS_CERT and "
-                  "EDGECLOUD_CLOUD_ADMIN_PORT are for --engine uvicorn (put a TLS proxy in front of Ray Serve)",
-                  file=sys.stderr)
+        if settings.admin_port is not None:
+            print("edgecloud-cloud: --engine ray serves on one port: EDGECLOUD_CLOUD_ADMIN_PORT is for --engine "
+                  "uvicorn", file=sys.stderr)
             return 2
         try:
-            from cloud_server.ray_main import run_on_ray
+            from cloud_server.ray_main import RayTLSError, run_on_ray
         except ImportError as exc:
             print(f"edgecloud-cloud: --engine ray needs the ray extra (pip install 'edgecloud[ray]'): {exc}",
                   file=sys.stderr)
             return 2
-        return run_on_ray(settings, replicas=args.replicas, min_replicas=args.min_replicas,
-                          max_replicas=args.max_replicas, target_ongoing=args.target_ongoing,
-                          threads=args.replica_threads, num_cpus=args.num_cpus, address=args.ray_address)
+        try:
+            return run_on_ray(settings, replicas=args.replicas, min_replicas=args.min_replicas,
+                              max_replicas=args.max_replicas, target_ongoing=args.target_ongoing,
+                              threads=args.replica_threads, num_cpus=args.num_cpus, address=args.ray_address)
+        except RayTLSError as exc:
+            print(f"edgecloud-cloud: {exc}", file=sys.stderr)
+            return 2
 
     return serve("edgecloud-cloud", "Run the cloud service (full ResNet-18).", CloudSettings, create, argv,
                  extra_args=_engine_args, runner=run)

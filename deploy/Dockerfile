@@ -45,14 +45,14 @@ FROM base AS cloud
 ENV EDGECLOUD_CLOUD_HOST=0.0.0.0 EDGECLOUD_CLOUD_PORT=8001
 EXPOSE 8001
 HEALTHCHECK --interval=5s --timeout=3s --start-period=60s --retries=5 \
-  CMD ["python", "-m", "serving.healthcheck", "http://127.0.0.1:8001/readyz"]
+  CMD ["python", "-m", "serving.healthcheck", "--service", "cloud"]
 CMD ["edgecloud-cloud"]
 
 FROM base AS edge
 ENV EDGECLOUD_EDGE_HOST=0.0.0.0 EDGECLOUD_EDGE_PORT=8000
 EXPOSE 8000
 HEALTHCHECK --interval=5s --timeout=3s --start-period=60s --retries=5 \
-  CMD ["python", "-m", "serving.healthcheck", "http://127.0.0.1:8000/readyz"]
+  CMD ["python", "-m", "serving.healthcheck", "--service", "edge"]
 CMD ["edgecloud-edge"]
 
 # The cloud tier on Ray Serve (edgecloud-cloud --engine ray; the image of the Kubernetes RayService's head

@@ -2,7 +2,8 @@
 configuration, podman's Docker API for docker-compose, and the healthchecks that nobody else schedules.
 
     python -m loadtest.containers build      # the base image and the four images, timed, with their sizes
-    python -m loadtest.containers up         # build, then docker-compose up -d until edge and cloud are healthy
+    python -m loadtest.containers up         # build, make certs, docker-compose up -d until edge and cloud are
+                                             # healthy (EDGECLOUD_CLOUD_TOKEN set)
     python -m loadtest.containers down       # docker-compose down
 
 What each piece is for, on a host without a Docker engine or an image registry (CI machines, this one):
@@ -249,10 +250,13 @@ class Compose:
         return self("logs", "--no-color", "--tail", "200", check=False).stdout
 
 
-def stack_env(token: str, runs: Path, *, prefix: str = "edgecloud", tag: str = "latest") -> dict[str, str]:
-    """The compose variables for a stack of the images :func:`build_images` made."""
+def stack_env(token: str, runs: Path, certs: Path, *, gid: int | None = None, prefix: str = "edgecloud",
+              tag: str = "latest") -> dict[str, str]:
+    """The compose variables for a stack of the images :func:`build_images` made, with the site's secrets in
+    ``certs`` (what ``make certs`` made there, keys readable by the group ``gid``: by default the folder's)."""
     return {"EDGECLOUD_CLOUD_TOKEN": token, "EDGECLOUD_IMAGE_PREFIX": prefix, "EDGECLOUD_IMAGE_TAG": tag,
-            "EDGECLOUD_ZENOH_IMAGE": f"{prefix}-zenoh:{tag}", "EDGECLOUD_RUNS": str(runs)}
+            "EDGECLOUD_ZENOH_IMAGE": f"{prefix}-zenoh:{tag}", "EDGECLOUD_RUNS": str(runs),
+            "EDGECLOUD_CERTS": str(certs), "EDGECLOUD_GID": str(certs.stat().st_gid if gid is None else gid)}
 
 
 def _report(builds: Sequence[ImageBuild], base_s: float) -> str:
@@ -276,19 +280,26 @@ def main(argv: Sequence[str] | None = None) -> int:
             base_s = build_base(args.base) if args.base == BASE_IMAGE else 0.0
             print(_report(build_images(base=args.base), base_s))
         if args.command in ("up", "down"):
-            token = os.environ.get("EDGECLOUD_CLOUD_TOKEN") or os.urandom(24).hex()
+            from serving.certs import make_certs
+
+            token = os.environ.get("EDGECLOUD_CLOUD_TOKEN")
+            if not token:
+                print("containers: error: set EDGECLOUD_CLOUD_TOKEN to a secret (openssl rand -hex 24)",
+                      file=sys.stderr)
+                return 2
+            certs = make_certs(ROOT / "certs", group_readable=True).folder  # make certs: kept while valid
             folder = Path(tempfile.mkdtemp(prefix="edgecloud-podman-"))
             with podman_service(folder) as host:
-                compose = Compose(host, stack_env(token, ROOT / "runs"))
+                compose = Compose(host, stack_env(token, ROOT / "runs", certs))
                 if args.command == "down":
                     compose("down", "--remove-orphans")
                     return 0
                 with HealthPump():
                     compose("up", "-d", "--no-build")
                     took = compose.wait_healthy("cloud", "edge")
-                print(f"edge http://127.0.0.1:8000 and cloud http://127.0.0.1:8001 healthy after {took:.0f} s "
-                      f"(token {token}); healthchecks are not scheduled without systemd: run "
-                      "`podman healthcheck run` yourself, or watch /readyz")
+                print(f"edge https://127.0.0.1:8000 and cloud https://127.0.0.1:8001 healthy after {took:.0f} s "
+                      f"(CA {certs}/ca.pem, robot tokens {certs}/robot-tokens.txt); healthchecks are not scheduled "
+                      "without systemd: run `podman healthcheck run` yourself, or watch /readyz")
     except (RuntimeError, TimeoutError, subprocess.SubprocessError) as exc:
         print(f"containers: error: {exc}", file=sys.stderr)
         return 1

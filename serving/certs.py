@@ -13,8 +13,8 @@ writes into ``--out``:
     <client>.pem, .key        one per ``--client``: common name = the name (what an ACL's
                               ``cert_common_names`` matches), for Zenoh's mutual TLS
     <server>-https.pem, .key  one per ``--server``: an HTTPS server certificate (the services' ``tls_cert``
-                              and ``tls_key``), SANs the name (the compose service), localhost and 127.0.0.1
-                              (``--server-san`` adds more)
+                              and ``tls_key``), SANs the name (the compose service; the cloud's also
+                              cloud-ray), localhost and 127.0.0.1 (``--server-san`` adds more)
     robot-tokens.txt          ``id:token`` lines, one random token per ``--robot`` (default robot1): the
                               edge's ``robot_tokens_file``, and what a load test presents
                               (``edgecloud-loadtest --robot-token-file``)
@@ -41,7 +41,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["DEFAULT_CLIENTS", "DEFAULT_ROBOTS", "DEFAULT_SERVERS", "ROUTER_SANS", "SERVER_SANS", "SiteCerts",
+__all__ = ["DEFAULT_CLIENTS", "DEFAULT_ROBOTS", "DEFAULT_SERVERS", "ROUTER_SANS", "SERVER_ALIASES", "SERVER_SANS",
+           "SiteCerts",
            "make_certs", "make_robot_tokens", "main"]
 
 #: Names a router is reached by here and in docker-compose.yml (its services zenoh, edge and cloud).
@@ -53,6 +54,8 @@ DEFAULT_SERVERS = ("edge", "cloud")
 #: The robots that get an HTTP token in ``robot-tokens.txt``.
 DEFAULT_ROBOTS = ("robot1",)
 SERVER_SANS = ("localhost", "127.0.0.1")
+#: Other compose services that serve with a server's certificate: the cloud on Ray Serve (profile ray).
+SERVER_ALIASES = {"cloud": ("cloud-ray",)}
 _RENEW_BEFORE_S = 30 * 24 * 3600
 
 
@@ -64,6 +67,8 @@ class SiteCerts:
     clients: tuple[str, ...]
     made: tuple[str, ...]
     servers: tuple[str, ...] = ()
+    #: the robots that got a new token in ``robot-tokens.txt`` this time
+    new_robots: tuple[str, ...] = ()
 
     @property
     def ca(self) -> Path:
@@ -174,9 +179,10 @@ def _check_name(kind: str, name: str) -> None:
 def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_CLIENTS,
                router_names: Sequence[str] = ROUTER_SANS, servers: Sequence[str] = DEFAULT_SERVERS,
                server_names: Sequence[str] = (), days: int = 825, ca_days: int = 3650,
-               group_readable: bool = False) -> SiteCerts:
-    """Make (or keep) the CA, the router's certificate, one client certificate per name in ``clients`` and one
-    HTTPS server certificate per name in ``servers`` (SANs: the name, localhost, 127.0.0.1, ``server_names``).
+               robots: Sequence[str] = DEFAULT_ROBOTS, group_readable: bool = False) -> SiteCerts:
+    """Make (or keep) the CA, the router's certificate, one client certificate per name in ``clients``, one
+    HTTPS server certificate per name in ``servers`` (SANs: the name and its :data:`SERVER_ALIASES`, localhost,
+    127.0.0.1, ``server_names``) and an HTTP token per robot of ``robots`` (:func:`make_robot_tokens`).
 
     Example::
 
@@ -206,7 +212,8 @@ def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_
         leaves = [("router", "router", list(router_names), "serverAuth,clientAuth")]
         leaves += [(name, name, [name], "clientAuth") for name in clients]
         extra = [n for n in server_names if n not in SERVER_SANS]
-        leaves += [(f"{name}-https", name, list(dict.fromkeys([name, *SERVER_SANS, *extra])), "serverAuth")
+        leaves += [(f"{name}-https", name,
+                    list(dict.fromkeys([name, *SERVER_ALIASES.get(name, ()), *SERVER_SANS, *extra])), "serverAuth")
                    for name in servers]
         for stem, cn, sans, usage in leaves:
             cert, key = folder / f"{stem}.pem", folder / f"{stem}.key"
@@ -214,7 +221,9 @@ def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_
                 _sign(tmp, ca, ca_key, cert, key, cn, sans, usage, days)
                 made.append(cert.name)
             os.chmod(key, 0o640 if group_readable else 0o600)
-    return SiteCerts(folder, tuple(clients), tuple(made), tuple(servers))
+    new_robots = make_robot_tokens(folder / "robot-tokens.txt", robots, group_readable=group_readable) if robots \
+        else []
+    return SiteCerts(folder, tuple(clients), tuple(made), tuple(servers), tuple(new_robots))
 
 
 def make_robot_tokens(path: str | os.PathLike[str], robots: Sequence[str], *,
@@ -272,14 +281,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         certs = make_certs(args.out, clients=args.client or DEFAULT_CLIENTS,
                            router_names=(*ROUTER_SANS, *(s for s in args.san if s not in ROUTER_SANS)),
                            servers=args.server or DEFAULT_SERVERS, server_names=args.server_san, days=args.days,
-                           group_readable=args.group_readable)
-        robots = make_robot_tokens(certs.robot_tokens, args.robot or DEFAULT_ROBOTS,
-                                   group_readable=args.group_readable)
+                           robots=args.robot or DEFAULT_ROBOTS, group_readable=args.group_readable)
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
         print(f"certs: error: {exc}", file=sys.stderr)
         return 1
     print(f"{certs.folder}: " + (f"made {', '.join(certs.made)}" if certs.made else "every certificate still valid")
-          + (f"; new robot tokens for {', '.join(robots)} in {certs.robot_tokens.name}" if robots else ""))
+          + (f"; new robot tokens for {', '.join(certs.new_robots)} in {certs.robot_tokens.name}"
+             if certs.new_robots else ""))
     return 0
 
 

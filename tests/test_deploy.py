@@ -49,7 +49,8 @@ def test_the_ray_profile_runs_the_cloud_on_ray_serve_with_the_plain_clouds_setti
     for key in svc["environment"]:
         assert key[len("EDGECLOUD_CLOUD_"):].lower() in CloudSettings.model_fields, key
     edge_url = COMPOSE["services"]["edge"]["environment"]["EDGECLOUD_EDGE_CLOUD_URL"]
-    assert edge_url == "${EDGECLOUD_EDGE_CLOUD_URL:-http://cloud:8001}"  # set it to http://cloud-ray:8001
+    assert edge_url == "${EDGECLOUD_EDGE_CLOUD_URL:-https://cloud:8001}"  # set it to https://cloud-ray:8001
+    assert svc["environment"]["EDGECLOUD_CLOUD_TLS_CERT"] == plain["environment"]["EDGECLOUD_CLOUD_TLS_CERT"]
 
 
 @pytest.mark.parametrize("name", ["cloud", "edge"])
@@ -62,13 +63,22 @@ def test_environment_names_are_settings_fields(name):
 
 
 @pytest.mark.parametrize("name", ["cloud", "edge"])
-def test_healthcheck_port_and_published_port_match_the_settings(name):
+def test_healthcheck_and_published_port_match_the_settings(name):
+    """The healthcheck reads the service's own settings (port, TLS), in compose and in the image."""
     _, prefix = SETTINGS[name]
     svc = COMPOSE["services"][name]
     port = svc["environment"][f"{prefix}PORT"]
-    assert f"127.0.0.1:{port}/readyz" in " ".join(svc["healthcheck"]["test"])
-    assert svc["ports"] == [f"{port}:{port}"]
-    assert f"127.0.0.1:{port}/readyz" in DOCKERFILE
+    assert svc["healthcheck"]["test"] == ["CMD", "python", "-m", "serving.healthcheck", "--service", name]
+    assert f"{port}:{port}" in svc["ports"]
+    assert f'"serving.healthcheck", "--service", "{name}"' in DOCKERFILE
+    assert f"EDGECLOUD_{name.upper()}_PORT={port}" in DOCKERFILE
+
+
+def test_the_admin_surface_is_published_on_the_hosts_loopback_only():
+    env, ports = COMPOSE["services"]["edge"]["environment"], COMPOSE["services"]["edge"]["ports"]
+    admin = env["EDGECLOUD_EDGE_ADMIN_PORT"]
+    assert f"127.0.0.1:{admin}:{admin}" in ports and not any(p.endswith(f":{admin}") and p.count(":") == 1
+                                                              for p in ports)
 
 
 def test_the_cloud_token_is_required_and_shared():
@@ -77,18 +87,57 @@ def test_the_cloud_token_is_required_and_shared():
     assert COMPOSE["services"]["edge"]["environment"]["EDGECLOUD_EDGE_CLOUD_TOKEN"] == token
 
 
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    """What ``make certs`` makes, and the compose secrets mapped to its files (/run/secrets/NAME -> file)."""
+    from serving.certs import make_certs
+
+    certs = make_certs(tmp_path_factory.mktemp("certs"), group_readable=True)
+    secrets = {}
+    for name, spec in COMPOSE["secrets"].items():
+        m = re.fullmatch(r"\$\{EDGECLOUD_CERTS:-\./certs\}/(.+)", spec["file"])
+        assert m, spec
+        secrets[f"/run/secrets/{name}"] = certs.folder / m.group(1)
+    return certs, secrets
+
+
+def test_every_secret_is_a_file_of_make_certs_and_services_get_only_their_own(site):
+    certs, secrets = site
+    for path in secrets.values():
+        assert path.is_file(), f"make certs does not make {path.name}"
+    assert "ca.key" not in {p.name for p in secrets.values()}  # the CA's key never leaves the host
+    services = COMPOSE["services"]
+    for name, svc in services.items():
+        used = set(re.findall(r"/run/secrets/(\w+)", json.dumps(svc)))
+        assert used <= set(svc.get("secrets", [])), (name, used)  # every path it names is mounted
+        assert set(svc.get("secrets", [])) <= used, (name, svc.get("secrets"))  # and nothing else
+        if svc.get("secrets"):
+            assert svc["group_add"] == [COMPOSE["services"]["cloud"]["group_add"][0]]
+    keys = {n: {s for s in svc.get("secrets", []) if s.endswith("_key")} for n, svc in services.items()}
+    assert keys["cloud"] == {"cloud_key"} and keys["edge"] == {"edge_key"} and keys["zenoh"] == {"router_key"}
+    assert not keys["robot"] and not keys["loadtest"]
+    assert re.fullmatch(r"\$\{EDGECLOUD_GID:\?.+\}", services["edge"]["group_add"][0])
+
+
 @pytest.mark.parametrize("name", ["cloud", "edge"])
-def test_the_environment_parses_as_the_container_would(name, monkeypatch):
+def test_the_environment_parses_as_the_container_would(name, monkeypatch, site):
+    _, secrets = site
     cls, prefix = SETTINGS[name]
     for key, value in COMPOSE["services"][name]["environment"].items():
-        # ${VAR:-default} takes its default; the required token gets a value
+        # ${VAR:-default} takes its default; the required token gets a value; secrets are make certs' files
         m = re.fullmatch(r"\$\{\w+:-(.*)\}", str(value))
-        monkeypatch.setenv(key, m.group(1) if m else "a-secret" if "${" in str(value) else str(value))
+        value = m.group(1) if m else "a-secret" if "${" in str(value) else str(value)
+        monkeypatch.setenv(key, str(secrets.get(value, value)))
     settings = cls()
-    assert settings.zenoh.connect == ("tcp/zenoh:7447",) and settings.zenoh_enabled
+    assert settings.zenoh.connect == ("tls/zenoh:7447",) and settings.zenoh_enabled
+    assert settings.zenoh.tls_root_ca is not None and settings.zenoh.tls_root_ca.name == "ca.pem"
     assert settings.host == "0.0.0.0"
+    assert settings.tls_cert is not None and settings.tls_cert.name == f"{name}-https.pem"
+    assert settings.tls_key is not None and settings.tls_key.name == f"{name}-https.key"
     if name == "edge":
-        assert settings.cloud_url == "http://cloud:8001"
+        assert settings.cloud_url == "https://cloud:8001" and settings.cloud_ca is not None
+        assert settings.robot_tokens is not None and set(settings.robot_tokens) == {"robot1"}
+        assert settings.admin_port is not None
 
 
 def test_dockerfile_targets_and_commands_exist():
@@ -115,9 +164,13 @@ def test_the_router_image_takes_the_compose_command_of_the_official_one():
 
     assert re.search(r'^ENTRYPOINT \["python", "-m", "serving.router"\]', DOCKERFILE, flags=re.M)
     cmd = json.loads(re.search(r"^FROM python AS zenoh$.*?^CMD (\[.*?\])$", DOCKERFILE, flags=re.M | re.S)[1])
-    for argv in (cmd, COMPOSE["services"]["zenoh"]["command"]):  # zenohd's flags, which our router takes too
-        args = build_parser().parse_args(argv)
-        assert args.listen == ["tcp/0.0.0.0:7447"] and args.multicast is False
+    args = build_parser().parse_args(cmd)
+    assert args.listen == ["tcp/0.0.0.0:7447"] and args.multicast is False
+    # compose's: TLS by zenohd's --cfg, which our router takes too, with the router's secrets
+    args = build_parser().parse_args(COMPOSE["services"]["zenoh"]["command"])
+    assert args.listen == ["tls/0.0.0.0:7447"] and args.multicast is False
+    assert dict(args.cfg) == {"transport/link/tls/listen_certificate": '"/run/secrets/router_cert"',
+                              "transport/link/tls/listen_private_key": '"/run/secrets/router_key"'}
     assert COMPOSE["services"]["zenoh"]["image"].startswith("${EDGECLOUD_ZENOH_IMAGE:-eclipse/zenoh:")
 
 
@@ -134,11 +187,13 @@ def test_loadtest_command_parses_and_shares_the_token():
 
     svc = COMPOSE["services"]["loadtest"]
     args = build_parser().parse_args(svc["command"][1:])
-    assert args.edge == "http://edge:8000" and args.cloud == "http://cloud:8001"
+    assert args.edge == "https://edge:8000" and args.cloud == "https://cloud:8001"
+    assert str(args.ca) == "/run/secrets/ca" and str(args.robot_token_file) == "/run/secrets/robot_tokens"
     assert svc["environment"]["EDGECLOUD_CLOUD_TOKEN"] == COMPOSE["services"]["cloud"]["environment"][
         "EDGECLOUD_CLOUD_TOKEN"]  # the CLI reads the token from the environment
 
 
 def test_robot_command_parses():
     args = robot_parser().parse_args(COMPOSE["services"]["robot"]["command"][1:])
-    assert args.connect == ["tcp/zenoh:7447"] and args.mode == "client"
+    assert args.connect == ["tls/zenoh:7447"] and args.mode == "client"
+    assert str(args.tls_root_ca) == "/run/secrets/ca"

@@ -6,6 +6,8 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
@@ -43,32 +45,72 @@ def test_the_command_refuses_a_bad_number_of_replicas(capsys):
         assert "--replicas" in capsys.readouterr().err
 
 
-def test_two_replicas_on_ray_serve_answer_as_the_plain_service_does(tmp_path):
+def test_two_replicas_on_ray_serve_answer_as_the_plain_service_does_over_https(tmp_path):
+    """With a certificate (what compose's ray profile runs) Serve's own proxy serves HTTPS: the same API, the
+    site's CA verifies it, plain HTTP gets nothing."""
+    from serving.certs import make_certs
+    from serving.http import ca_context
+
+    certs = make_certs(tmp_path / "certs", clients=(), servers=("cloud",))
     port = free_port()
     env = {**os.environ, "EDGECLOUD_CLOUD_TOKEN": "ray-t0ken", "EDGECLOUD_CLOUD_HOST": "127.0.0.1",
-           "EDGECLOUD_CLOUD_PORT": str(port)}
+           "EDGECLOUD_CLOUD_PORT": str(port), "EDGECLOUD_CLOUD_TLS_CERT": str(certs.server_cert("cloud")),
+           "EDGECLOUD_CLOUD_TLS_KEY": str(certs.server_key("cloud"))}
+    env.pop("RAY_SERVE_ENABLE_HA_PROXY", None)
     log = open(tmp_path / "cloud.log", "wb")  # noqa: SIM115 - closed below
     proc = subprocess.Popen([sys.executable, "-m", "cloud_server", "--engine", "ray", "--replicas", "2",
                              "--num-cpus", "2"], env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
-        url = f"http://127.0.0.1:{port}"
-        wait_ready(f"{url}/readyz", timeout=240, proc=proc)
-        with httpx.Client(base_url=url, timeout=30) as c:
+        url = f"https://127.0.0.1:{port}"
+        verify = ca_context(certs.ca)
+        wait_ready(f"{url}/readyz", timeout=240, proc=proc, verify=verify)
+        with httpx.Client(base_url=url, timeout=30, verify=verify) as c:
             frame = png()
-            for _ in range(8):
-                r = c.post("/v1/infer", content=frame, headers={"content-type": "image/png",
-                                                                "authorization": "Bearer ray-t0ken"})
-                assert r.status_code == 200 and r.json()["model"] == "slow"
+
+            def infer(_: int) -> httpx.Response:
+                return c.post("/v1/infer", content=frame, headers={"content-type": "image/png",
+                                                                   "authorization": "Bearer ray-t0ken"})
+
+            # Serve's proxy learns of the second replica a few seconds after the application is ready: requests
+            # four at a time until both have answered
+            replicas: set[str] = set()
+            deadline = time.monotonic() + 60
+            with ThreadPoolExecutor(4) as pool:
+                while len(replicas) < 2 and time.monotonic() < deadline:
+                    answers = list(pool.map(infer, range(8)))
+                    assert all(r.status_code == 200 and r.json()["model"] == "slow" for r in answers)
+                    replicas |= {r.json()["replica"] for r in answers}
             r = c.post("/v1/infer", content=frame, headers={"content-type": "image/png"})
             assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
             r = c.post("/v1/infer", content=b"not an image", headers={"content-type": "image/png",
                                                                       "authorization": "Bearer ray-t0ken"})
             assert 400 <= r.status_code < 500 and "error" in r.json()
             assert "edgecloud_cloud_requests_total" in c.get("/metrics").text
+        with pytest.raises(httpx.HTTPError):
+            httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=5)
+        assert len(replicas) == 2, replicas
     finally:
         code = stop_process(proc, timeout=60)
         log.close()
     assert code == 0, (tmp_path / "cloud.log").read_text()[-3000:]
+
+
+def test_https_is_refused_where_the_ingress_cannot_serve_it(monkeypatch, capsys, tmp_path):
+    from cloud_server.__main__ import main
+    from cloud_server.ray_main import HA_PROXY_ENV, RayTLSError, start_ray
+    from serving.certs import make_certs
+
+    with pytest.raises(RayTLSError, match="joined by address"):
+        start_ray(address="ray://head:10001", tls=True)
+    monkeypatch.setenv(HA_PROXY_ENV, "1")
+    with pytest.raises(RayTLSError, match="HAProxy ingress serves no HTTPS"):
+        start_ray(num_cpus=1, tls=True)
+    certs = make_certs(tmp_path, clients=(), servers=("cloud",))
+    monkeypatch.setenv("EDGECLOUD_CLOUD_TOKEN", "t")
+    monkeypatch.setenv("EDGECLOUD_CLOUD_TLS_CERT", str(certs.server_cert("cloud")))
+    monkeypatch.setenv("EDGECLOUD_CLOUD_TLS_KEY", str(certs.server_key("cloud")))
+    assert main(["--engine", "ray", "--replicas", "1"]) == 2
+    assert "HAProxy ingress serves no HTTPS" in capsys.readouterr().err
 
 
 def test_pinning_confines_every_thread_of_the_replica_to_one_cpu_chosen_by_its_rank():

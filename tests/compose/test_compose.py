@@ -1,5 +1,6 @@
-"""The compose stack for real (``make compose-test``): images built, docker-compose.yml brought up on podman,
-frames to the edge's REST endpoint, the robot and loadtest profiles, the cloud killed mid-stream and
+"""The compose stack for real (``make compose-test``): images built, the site's certificates and robot tokens
+made (``make certs``), docker-compose.yml brought up on podman with TLS on every link, frames to the edge's
+REST endpoint with a robot's token, the robot and loadtest profiles, the cloud killed mid-stream and
 restarted, everything torn down also on failure. Prints the time of every step and the image sizes.
 
 Skipped, with the reason, where podman, docker-compose, debootstrap or runc is not installed or podman
@@ -36,9 +37,10 @@ from loadtest.containers import (
 
 pytestmark = pytest.mark.compose
 
-EDGE = "http://127.0.0.1:8000"
-CLOUD = "http://127.0.0.1:8001"
-CLOUD_RAY = "http://127.0.0.1:8002"
+EDGE = "https://127.0.0.1:8000"
+EDGE_ADMIN = "https://127.0.0.1:9000"
+CLOUD = "https://127.0.0.1:8001"
+CLOUD_RAY = "https://127.0.0.1:8002"
 
 
 def _skip_reason() -> str | None:
@@ -79,6 +81,26 @@ def _frame() -> bytes:
     return generated_stream(1, seed=3).frames[0].data
 
 
+class Site:
+    """The site's secrets (make certs) as the test's clients use them: the CA, a robot's token."""
+
+    def __init__(self, folder: Path) -> None:
+        from serving.auth import read_token_file
+        from serving.certs import make_certs
+        from serving.http import ca_context
+
+        self.certs = make_certs(folder, group_readable=True)
+        self.verify = ca_context(self.certs.ca)
+        self.robot_token = read_token_file(self.certs.robot_tokens)["robot1"].get_secret_value()
+        self.headers = {"authorization": f"Bearer {self.robot_token}"}
+
+    def client(self, **kw: object) -> httpx.Client:
+        return httpx.Client(verify=self.verify, timeout=30, headers=self.headers, **kw)  # type: ignore[arg-type]
+
+
+SITE: Site
+
+
 def _infer(client: httpx.Client, frame: bytes, **params: str) -> dict:
     r = client.post(f"{EDGE}/v1/infer", content=frame, headers={"content-type": "image/png"}, params=params)
     assert r.status_code == 200, r.text
@@ -99,8 +121,11 @@ def test_the_compose_stack_end_to_end(tmp_path):
     os.chown(runs, 10001, 10001)  # the loadtest image runs as the edgecloud user (uid 10001)
     token = secrets.token_hex(16)
     frame = _frame()
+    global SITE
+    with steps("make certs (the site's CA, certificates, robot tokens)"):
+        SITE = Site(tmp_path / "certs")
     with podman_service(tmp_path) as docker_host:
-        compose = Compose(docker_host, stack_env(token, runs))
+        compose = Compose(docker_host, stack_env(token, runs, SITE.certs.folder))
         try:
             with HealthPump(interval=2.0):
                 _run_stack(compose, steps, frame, runs)
@@ -128,22 +153,34 @@ def _run_stack(compose: Compose, steps: Steps, frame: bytes, runs: Path) -> None
                           capture_output=True, text=True).stdout.strip()
     assert user == "10001", f"the edge runs as uid {user!r}, not the edgecloud user"
 
-    with httpx.Client(timeout=30) as client, steps("20 frames to the edge's REST endpoint"):
+    with SITE.client() as client, steps("20 frames to the edge's REST endpoint, over HTTPS with a robot token"):
         answers = [_infer(client, frame) for _ in range(10)] + [_infer(client, frame, policy="slow")
                                                                 for _ in range(10)]
         assert all(a["decision"]["policy"].startswith("selector") for a in answers[:10]), answers[0]["decision"]
+        # the edge reached the cloud over HTTPS, verifying it against the site's CA
         assert all(a["model"] == "slow" and not a["degraded"] for a in answers[10:]), answers[10:]
         assert client.get(f"{CLOUD}/v1/infer").status_code in (401, 405)  # the published cloud port answers
-        metrics = client.get(f"{EDGE}/metrics").text
+        metrics = client.get(f"{EDGE_ADMIN}/metrics").text  # the admin port, on the host's loopback
         assert "edgecloud" in metrics
+        assert client.get(f"{EDGE}/metrics").status_code == 404  # not on the inference port
+    with httpx.Client(verify=SITE.verify, timeout=30) as anonymous, steps("without a token, without TLS"):
+        r = anonymous.post(f"{EDGE}/v1/infer", content=frame, headers={"content-type": "image/png"})
+        assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized", r.text
+        for url in ("http://127.0.0.1:8000/readyz", "http://127.0.0.1:8001/readyz"):
+            with pytest.raises(httpx.HTTPError):  # plain HTTP on a TLS port: the connection is dropped
+                httpx.get(url, timeout=10)
+        _zenoh_refuses_plain_tcp()
+        logs = compose.logs()
+        assert SITE.robot_token not in logs and compose.env["EDGECLOUD_CLOUD_TOKEN"] not in logs
 
     with steps("robot profile: 30 frames over Zenoh"):
         r = compose("--profile", "robot", "run", "--rm", "robot", "edgecloud-robot", "--mode", "client",
-                    "--connect", "tcp/zenoh:7447", "--frames", "30", "--fps", "10", "--quiet", timeout=600)
+                    "--connect", "tls/zenoh:7447", "--tls-root-ca", "/run/secrets/ca", "--frames", "30", "--fps",
+                    "10", "--quiet", timeout=600)
         summary = json.loads(r.stdout[r.stdout.index("{"):])
         # the edge answers every frame it does not replace by a newer one of the same robot (when it falls
         # behind it keeps the newest): nothing is lost without being counted
-        zenoh = httpx.get(f"{EDGE}/v1/telemetry", timeout=30).json()["zenoh"]
+        zenoh = httpx.get(f"{EDGE_ADMIN}/v1/telemetry", timeout=30, verify=SITE.verify).json()["zenoh"]
         assert len(zenoh) == 1, zenoh
         (robot,) = zenoh.values()
         assert summary["frames_sent"] == robot["received"] == 30, (summary, robot)
@@ -154,7 +191,8 @@ def _run_stack(compose: Compose, steps: Steps, frame: bytes, runs: Path) -> None
 
     with steps("loadtest profile: 24 frames per policy, report on the host"):
         compose("--profile", "loadtest", "run", "--rm", "loadtest", "edgecloud-loadtest", "run", "--edge",
-                "http://edge:8000", "--cloud", "http://cloud:8001", "--frames", "24", "--out", "/runs/loadtest",
+                "https://edge:8000", "--cloud", "https://cloud:8001", "--ca", "/run/secrets/ca",
+                "--robot-token-file", "/run/secrets/robot_tokens", "--frames", "24", "--out", "/runs/loadtest",
                 "--quiet", timeout=900)
         report = json.loads((runs / "loadtest" / "report.json").read_text())
         assert {"fast", "slow", "random"} <= set(report["policies"]) and report["frames"] == 24
@@ -171,9 +209,11 @@ def _the_ray_profile(compose: Compose, steps: Steps, frame: bytes) -> None:
     with steps("ray profile: docker-compose up -d cloud-ray, until healthy"):
         compose("--profile", "ray", "up", "-d", "--no-build", "cloud-ray")
         compose.wait_healthy("cloud-ray", timeout=400)
-    with httpx.Client(timeout=30) as client, steps("24 frames to cloud-ray's published port"):
+    with httpx.Client(timeout=30, verify=SITE.verify) as client, \
+            steps("frames to cloud-ray's published port (HTTPS) until both replicas answered"):
         replicas = set()
-        for _ in range(24):
+        deadline = time.monotonic() + 120  # Serve's proxy learns of a replica a few seconds after it is up
+        while len(replicas) < 2 and time.monotonic() < deadline:
             r = client.post(f"{CLOUD_RAY}/v1/infer", content=frame,
                             headers={"content-type": "image/png", "authorization": f"Bearer {token}"})
             assert r.status_code == 200 and r.json()["model"] == "slow", r.text[:300]
@@ -181,12 +221,14 @@ def _the_ray_profile(compose: Compose, steps: Steps, frame: bytes) -> None:
         r = client.post(f"{CLOUD_RAY}/v1/infer", content=frame, headers={"content-type": "image/png"})
         assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
     assert len(replicas) == 2, replicas  # the profile's two replicas both serve
-    ray_compose = Compose(compose.docker_host, {**compose.env, "EDGECLOUD_EDGE_CLOUD_URL": "http://cloud-ray:8001"})
-    with steps("the edge recreated with EDGECLOUD_EDGE_CLOUD_URL=http://cloud-ray:8001, until healthy"):
+    ray_compose = Compose(compose.docker_host, {**compose.env, "EDGECLOUD_EDGE_CLOUD_URL": "https://cloud-ray:8001"})
+    with steps("the edge recreated with EDGECLOUD_EDGE_CLOUD_URL=https://cloud-ray:8001, until healthy"):
         ray_compose("--profile", "ray", "up", "-d", "--no-build", "--no-deps", "edge")
         ray_compose.wait_healthy("edge", timeout=300)
-    with httpx.Client(timeout=30) as client, steps("20 frames with policy=slow through the edge to Ray Serve"):
+    with SITE.client() as client, steps("frames with policy=slow through the edge to Ray Serve"):
         answers = [_infer(client, frame, policy="slow") for _ in range(20)]
+        while len({a["slow"]["replica"] for a in answers if a["slow"]}) < 2 and len(answers) < 80:
+            answers.append(_infer(client, frame, policy="slow"))
     assert all(a["model"] == "slow" and not a["degraded"] for a in answers), [a["degraded_reason"] for a in answers]
     served = {a["slow"]["replica"] for a in answers}
     assert served <= replicas and len(served) == 2, (served, replicas)
@@ -201,7 +243,7 @@ def _kill_the_cloud_mid_stream(compose: Compose, steps: Steps, frame: bytes) -> 
     stop = threading.Event()
 
     def stream() -> None:
-        with httpx.Client(timeout=30) as client:
+        with SITE.client() as client:
             while not stop.is_set():
                 try:
                     r = client.post(f"{EDGE}/v1/infer", content=frame, params={"policy": "slow"},
@@ -253,6 +295,18 @@ def _kill_the_cloud_mid_stream(compose: Compose, steps: Steps, frame: bytes) -> 
     assert outage and all(a["model"] == "fast" for a in outage)
     assert degraded and all(a["degraded_reason"] for a in results if a["degraded"])
     assert len(degraded) + len(local) == len(outage), [a["decision"]["reason"] for a in outage][:5]
+
+
+def _zenoh_refuses_plain_tcp() -> None:
+    """The router's published port speaks TLS only: a plain tcp/ client cannot open a session."""
+    import zenoh
+
+    from serving.zenoh_util import ZenohSettings, make_config
+
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(make_config(ZenohSettings("client", connect=("tcp/127.0.0.1:7447",)))).close()
+    tls = ZenohSettings("client", connect=("tls/localhost:7447",), tls_root_ca=SITE.certs.ca)
+    zenoh.open(make_config(tls)).close()  # and a client that trusts the site's CA can
 
 
 def _wait(cond, timeout: float, what: str) -> None:
