@@ -315,11 +315,13 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
 
     @app.get("/readyz", responses={503: _ERRORS[503]})
     async def readyz() -> dict[str, Any]:
-        """Model loaded and warm."""
+        """Model loaded and warm; which selector estimators this calibration serves (a client picks its
+        policies from them: the telemetry that says so too may be on the admin port)."""
         svc = service()
         return {"status": "ready", "model": getattr(svc.fast, "identity", None) or "fast",
                 "cloud": svc.breaker.state(time.monotonic()),
-                "c_slow_s": svc.c_slow() if svc.tracker.reachable else None}
+                "c_slow_s": svc.c_slow() if svc.tracker.reachable else None,
+                "estimators": svc.estimators()}
 
     @app.get("/v1/telemetry")
     async def telemetry() -> dict[str, Any]:

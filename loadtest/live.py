@@ -55,12 +55,11 @@ def live_runs(edge: str, cloud: str, token: str, frames: Sequence[Any], load: An
 
 def unservable(edge: str, runs: dict[str, dict[str, str]], *, timeout: float = 10.0) -> dict[str, str]:
     """The runs whose selector estimator the edge's calibration cannot serve (name -> the edge's reason), read
-    from its telemetry; empty for an edge that does not report its estimators, or reports them elsewhere."""
+    from its ``/readyz`` (open, on the inference port, whatever the admin port); empty for an edge that does
+    not report its estimators."""
     import httpx
 
-    r = httpx.get(f"{edge}/v1/telemetry", timeout=timeout)
-    if r.status_code == 404:  # its telemetry answers on its admin port (EDGECLOUD_EDGE_ADMIN_PORT)
-        return {}
+    r = httpx.get(f"{edge}/readyz", timeout=timeout)
     r.raise_for_status()
     served = r.json().get("estimators") or {}
     out: dict[str, str] = {}

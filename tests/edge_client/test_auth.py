@@ -134,6 +134,9 @@ async def test_the_admin_surface_answers_on_the_admin_port_only(tokens_file):
             for client in (main, admin):
                 assert (await client.get("/healthz")).status_code == 200
                 assert (await client.get("/readyz")).json()["status"] == "ready"
+            # what a client needs to pick its policies stays on the open port: the estimators served
+            served = (await main.get("/readyz")).json()["estimators"]
+            assert served == (await admin.get("/v1/telemetry")).json()["estimators"] and "empirical" in served
 
 
 async def test_the_clouds_metrics_answer_on_its_admin_port_only():

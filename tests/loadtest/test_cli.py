@@ -101,3 +101,23 @@ def test_the_zenoh_stream_mode_carries_the_per_frame_policy(tmp_path, capsys):
     assert pol["fast"]["answered"] + pol["fast"]["dropped"] == 5 and pol["fast"]["failed"] == 0
     assert pol["fast"]["answered"] >= 1 and pol["slow"]["answered"] >= 1
     assert pol["fast"]["slow_share"] == 0.0 and pol["slow"]["slow_share"] == 1.0  # the header's policy applied
+
+
+def test_runs_the_edge_cannot_serve_are_read_from_its_readyz(monkeypatch):
+    import httpx
+
+    from loadtest import live
+
+    body = {"status": "ready", "estimators": {"empirical": {"available": True, "reason": None},
+                                              "dnn_bound": {"available": False, "reason": "epsilon 1.17 >= 1"}}}
+    seen = []
+
+    def get(url, timeout):
+        seen.append(url)
+        return httpx.Response(200, json=body, request=httpx.Request("GET", url))
+
+    monkeypatch.setattr(httpx, "get", get)
+    runs = {"fast": {"policy": "fast"}, "selector:empirical": {"policy": "selector", "estimator": "empirical"},
+            "selector:dnn_bound": {"policy": "selector", "estimator": "dnn_bound"}}
+    assert live.unservable("https://edge:8000", runs) == {"selector:dnn_bound": "epsilon 1.17 >= 1"}
+    assert seen == ["https://edge:8000/readyz"]
