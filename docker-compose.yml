@@ -13,8 +13,9 @@
 #        -H 'content-type: image/png' --data-binary @frame.png https://localhost:8000/v1/infer
 # Keys and tokens reach the containers as secrets (/run/secrets/NAME, each service only its own). The
 # services run as the images' user (uid 10001) in the group EDGECLOUD_GID, which may read them: make certs
-# writes them mode 0640 (the CA's key, never mounted, stays 0600). The edge's /metrics, telemetry and
-# selector admin answer on its admin port, published on the host's loopback only (127.0.0.1:9000).
+# writes them mode 0640 (the CA's key, never mounted, stays 0600). The services' /metrics (and the edge's
+# telemetry and selector admin) answer on their admin ports, published on the host's loopback only
+# (127.0.0.1:9000 the edge, 127.0.0.1:9001 the cloud; cloud-ray's Serve proxy has one port).
 # Every setting is an environment variable (EDGECLOUD_CLOUD_*, EDGECLOUD_EDGE_*); see README.md. The build
 # and the images are too: EDGECLOUD_BASE_IMAGE (an image with Python 3.11), EDGECLOUD_TORCH_INDEX_URL,
 # EDGECLOUD_IMAGE_PREFIX and EDGECLOUD_IMAGE_TAG (the images' names), EDGECLOUD_ZENOH_IMAGE (the official
@@ -62,6 +63,7 @@ services:
       EDGECLOUD_CLOUD_PORT: "8001"
       EDGECLOUD_CLOUD_TLS_CERT: /run/secrets/cloud_cert
       EDGECLOUD_CLOUD_TLS_KEY: /run/secrets/cloud_key
+      EDGECLOUD_CLOUD_ADMIN_PORT: "9001"
       EDGECLOUD_CLOUD_THREADS: ${EDGECLOUD_CLOUD_THREADS:-2}
       EDGECLOUD_CLOUD_BATCH_MAX_SIZE: ${EDGECLOUD_CLOUD_BATCH_MAX_SIZE:-8}
       EDGECLOUD_CLOUD_BATCH_MAX_WAIT_MS: ${EDGECLOUD_CLOUD_BATCH_MAX_WAIT_MS:-2}
@@ -70,7 +72,7 @@ services:
       EDGECLOUD_CLOUD_ZENOH_CONNECT: '["tls/zenoh:7447"]'
       EDGECLOUD_CLOUD_ZENOH_TLS_ROOT_CA: /run/secrets/ca
     secrets: [ca, cloud_cert, cloud_key]
-    ports: ["8001:8001"]
+    ports: ["8001:8001", "127.0.0.1:9001:9001"]
     depends_on:
       zenoh: {condition: service_started}
     healthcheck:

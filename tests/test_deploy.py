@@ -74,9 +74,11 @@ def test_healthcheck_and_published_port_match_the_settings(name):
     assert f"EDGECLOUD_{name.upper()}_PORT={port}" in DOCKERFILE
 
 
-def test_the_admin_surface_is_published_on_the_hosts_loopback_only():
-    env, ports = COMPOSE["services"]["edge"]["environment"], COMPOSE["services"]["edge"]["ports"]
-    admin = env["EDGECLOUD_EDGE_ADMIN_PORT"]
+@pytest.mark.parametrize("name", ["cloud", "edge"])
+def test_the_admin_surface_is_published_on_the_hosts_loopback_only(name):
+    _, prefix = SETTINGS[name]
+    env, ports = COMPOSE["services"][name]["environment"], COMPOSE["services"][name]["ports"]
+    admin = env[f"{prefix}ADMIN_PORT"]
     assert f"127.0.0.1:{admin}:{admin}" in ports and not any(p.endswith(f":{admin}") and p.count(":") == 1
                                                               for p in ports)
 

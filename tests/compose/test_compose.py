@@ -40,6 +40,7 @@ pytestmark = pytest.mark.compose
 EDGE = "https://127.0.0.1:8000"
 EDGE_ADMIN = "https://127.0.0.1:9000"
 CLOUD = "https://127.0.0.1:8001"
+CLOUD_ADMIN = "https://127.0.0.1:9001"
 CLOUD_RAY = "https://127.0.0.1:8002"
 
 
@@ -163,6 +164,8 @@ def _run_stack(compose: Compose, steps: Steps, frame: bytes, runs: Path) -> None
         metrics = client.get(f"{EDGE_ADMIN}/metrics").text  # the admin port, on the host's loopback
         assert "edgecloud" in metrics
         assert client.get(f"{EDGE}/metrics").status_code == 404  # not on the inference port
+        assert "edgecloud_cloud_requests_total" in client.get(f"{CLOUD_ADMIN}/metrics").text
+        assert client.get(f"{CLOUD}/metrics").status_code == 404
     with httpx.Client(verify=SITE.verify, timeout=30) as anonymous, steps("without a token, without TLS"):
         r = anonymous.post(f"{EDGE}/v1/infer", content=frame, headers={"content-type": "image/png"})
         assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized", r.text
