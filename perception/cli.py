@@ -338,12 +338,31 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     cal, pairs = calibrate_selector(fast, slow, images=(split, start, args.n or n), seed=args.seed, delta=args.delta)
     out = Path(args.out) if args.out else assets / "selector_calibration.json"
     cal.save(out)
+    if out.resolve() == (assets / "selector_calibration.json").resolve():
+        _record_calibration(assets, cal, (split, start, args.n or n), args.seed)
     if args.pairs:
         np.savez_compressed(args.pairs, **pairs)  # type: ignore[arg-type]
         print(f"wrote {args.pairs}")
     print(cal.summary())
     print(f"wrote {out}")
     return 0
+
+
+def _record_calibration(assets: Path, cal: Any, images: tuple[str, int, int], seed: int) -> None:
+    """The model card says which images the shipped calibration was fitted on (its ``selector_calibration``
+    section and the ``selector.calibration`` role of ``data``), as ``make models`` writes them."""
+    card = assets / "model_card.json"
+    if not card.is_file():
+        return
+    data = json.loads(card.read_text())
+    data["selector_calibration"] = {"file": "selector_calibration.json", "images": list(images),
+                                    "feature": cal.table.feature if cal.table else None,
+                                    "source": cal.table.source if cal.table else None}
+    for role in data.get("data", []):
+        if role.get("role") == "selector.calibration":
+            role.update(split=images[0], start=images[1], n=images[2], seed=seed)
+    card.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    print(f"recorded the calibration images in {card}")
 
 
 def _ptq_twin(assets: Path, threads: int) -> Any:
@@ -468,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("calibrate", help="refit the selector's calibration on its calibration images",
                        formatter_class=fmt)
     c.add_argument("--assets", help=ASSETS_HELP)
-    c.add_argument("--n", type=int, default=0, help="calibration images (0: the protocol's 4000)")
+    c.add_argument("--n", type=int, default=0, help="calibration images (0: all of the protocol's)")
     c.add_argument("--seed", type=int, default=0, help="dataset seed")
     c.add_argument("--delta", type=float, default=0.05, help="share of pairs allowed outside Eq. coresetDNN")
     c.add_argument("--threads", type=int, default=2, help="torch threads")

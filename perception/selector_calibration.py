@@ -30,8 +30,11 @@ from selector import Calibration, calibrate, physical_loss_bound, squared_l2
 __all__ = ["CALIBRATION_IMAGES", "LABEL_BOX", "calibrate_on_pairs", "calibrate_selector", "flip_outputs",
            "paired_outputs"]
 
-#: ``(split, first image, count)`` of the selector's calibration pairs.
-CALIBRATION_IMAGES = ("calibration", 4000, 4000)
+#: ``(split, first image, count)`` of the selector's calibration pairs: 12,000 frames. With 4,000 the isotonic
+#: table's lowest row read 4.0e-4 where 8,000 more frames of the same range averaged 4.8e-4 (the lowest
+#: block of a monotone fit is the minimum over prefixes, biased low on few samples), enough for the selector
+#: to keep frames local just where every call still paid.
+CALIBRATION_IMAGES = ("calibration", 4000, 12000)
 
 
 def flip_outputs(y: NDArray[np.float64]) -> NDArray[np.float64]:
