@@ -251,19 +251,13 @@ class Testbed:
         import secrets
         import sys
 
-        from serving.local import wait_ready
+        from serving.local import https_env, wait_ready
 
         logs = Path(logs)
         logs.mkdir(parents=True, exist_ok=True)
         token = secrets.token_urlsafe(24)
         self.certs = certs
-        tls_c: dict[str, str] = {}
-        tls_e: dict[str, str] = {}
-        if certs is not None:
-            tls_c = {"EDGECLOUD_CLOUD_TLS_CERT": str(certs.server_cert("cloud")),
-                     "EDGECLOUD_CLOUD_TLS_KEY": str(certs.server_key("cloud"))}
-            tls_e = {"EDGECLOUD_EDGE_TLS_CERT": str(certs.server_cert("edge")),
-                     "EDGECLOUD_EDGE_TLS_KEY": str(certs.server_key("edge")), "EDGECLOUD_EDGE_CLOUD_CA": str(certs.ca)}
+        tls_c, tls_e = https_env(certs)
         cenv = {"EDGECLOUD_CLOUD_TOKEN": token, "EDGECLOUD_CLOUD_HOST": "0.0.0.0", "EDGECLOUD_CLOUD_PORT": "8001",
                 "EDGECLOUD_CLOUD_LOG_LEVEL": log_level, **tls_c, **(cloud_env or {})}
         eenv = {"EDGECLOUD_EDGE_CLOUD_URL": self.cloud_wan_url, "EDGECLOUD_EDGE_CLOUD_TOKEN": token,

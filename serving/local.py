@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from serving.certs import SiteCerts
 
-__all__ = ["Deployment", "free_port", "local_deployment", "service", "stop_process", "wait_ready"]
+__all__ = ["Deployment", "free_port", "https_env", "local_deployment", "service", "stop_process", "wait_ready"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -109,6 +109,17 @@ class Deployment:
         return {} if self.robot_token is None else {"authorization": f"Bearer {self.robot_token}"}
 
 
+def https_env(certs: SiteCerts | None) -> tuple[dict[str, str], dict[str, str]]:
+    """The cloud's and the edge's settings that serve both over HTTPS with the site's ``cloud-https`` and
+    ``edge-https`` certificates, the edge verifying the cloud against the site's CA (empty without ``certs``)."""
+    if certs is None:
+        return {}, {}
+    return ({"EDGECLOUD_CLOUD_TLS_CERT": str(certs.server_cert("cloud")),
+             "EDGECLOUD_CLOUD_TLS_KEY": str(certs.server_key("cloud"))},
+            {"EDGECLOUD_EDGE_TLS_CERT": str(certs.server_cert("edge")),
+             "EDGECLOUD_EDGE_TLS_KEY": str(certs.server_key("edge")), "EDGECLOUD_EDGE_CLOUD_CA": str(certs.ca)})
+
+
 @contextlib.contextmanager
 def local_deployment(
     *,
@@ -136,13 +147,7 @@ def local_deployment(
     cport, eport = free_port(), free_port()
     scheme = "http" if certs is None else "https"
     cloud_url, edge_url = f"{scheme}://{cloud_host}:{cport}", f"{scheme}://{edge_host}:{eport}"
-    cloud_sec: dict[str, str] = {}
-    edge_sec: dict[str, str] = {}
-    if certs is not None:
-        cloud_sec = {"EDGECLOUD_CLOUD_TLS_CERT": str(certs.server_cert("cloud")),
-                 "EDGECLOUD_CLOUD_TLS_KEY": str(certs.server_key("cloud"))}
-        edge_sec = {"EDGECLOUD_EDGE_TLS_CERT": str(certs.server_cert("edge")),
-                 "EDGECLOUD_EDGE_TLS_KEY": str(certs.server_key("edge")), "EDGECLOUD_EDGE_CLOUD_CA": str(certs.ca)}
+    cloud_sec, edge_sec = https_env(certs)
     robot = None
     if robot_token:
         robot = secrets.token_urlsafe(24)
