@@ -109,6 +109,7 @@ def _infer(client: httpx.Client, frame: bytes, **params: str) -> dict:
 
 
 @pytest.mark.skipif(_skip_reason() is not None, reason=str(_skip_reason()))
+@pytest.mark.timeout(5400)  # the base image and five images built from nothing take most of it
 def test_the_compose_stack_end_to_end(tmp_path):
     steps = Steps()
     with steps("base image (debootstrap, podman import; skipped when present)"):
