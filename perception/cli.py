@@ -351,13 +351,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def _record_calibration(assets: Path, cal: Any, images: tuple[str, int, int], seed: int) -> None:
     """The model card says which images the shipped calibration was fitted on (its ``selector_calibration``
     section and the ``selector.calibration`` role of ``data``), as ``make models`` writes them."""
+    from perception.selector_calibration import card_entry
+
     card = assets / "model_card.json"
     if not card.is_file():
         return
     data = json.loads(card.read_text())
-    data["selector_calibration"] = {"file": "selector_calibration.json", "images": list(images),
-                                    "feature": cal.table.feature if cal.table else None,
-                                    "source": cal.table.source if cal.table else None}
+    data["selector_calibration"] = card_entry(cal, images)
     for role in data.get("data", []):
         if role.get("role") == "selector.calibration":
             role.update(split=images[0], start=images[1], n=images[2], seed=seed)

@@ -210,13 +210,11 @@ def _run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from
     t = time.perf_counter()
     cal_path = assets / "selector_calibration.json"
     if "calibrate" in stages:
-        from perception.selector_calibration import calibrate_selector
+        from perception.selector_calibration import calibrate_selector, card_entry
 
         cal, _ = calibrate_selector(fast, slow, images=calibration, seed=seed)
         cal.save(cal_path)
-        card["selector_calibration"] = {"file": cal_path.name, "images": list(calibration),
-                                        "feature": cal.table.feature if cal.table else None,
-                                        "source": cal.table.source if cal.table else None}
+        card["selector_calibration"] = card_entry(cal, calibration, cal_path.name)
         if not quiet:
             print(cal.summary(), file=sys.stderr)
     times["calibrate"] = time.perf_counter() - t

@@ -27,14 +27,21 @@ from perception.predictor import Predictor
 from perception.runway import LABEL_BOX
 from selector import Calibration, calibrate, physical_loss_bound, squared_l2
 
-__all__ = ["CALIBRATION_IMAGES", "LABEL_BOX", "calibrate_on_pairs", "calibrate_selector", "flip_outputs",
-           "paired_outputs"]
+__all__ = ["CALIBRATION_IMAGES", "LABEL_BOX", "calibrate_on_pairs", "calibrate_selector", "card_entry",
+           "flip_outputs", "paired_outputs"]
 
 #: ``(split, first image, count)`` of the selector's calibration pairs: 12,000 frames. With 4,000 the isotonic
 #: table's lowest row read 4.0e-4 where 8,000 more frames of the same range averaged 4.8e-4 (the lowest
 #: block of a monotone fit is the minimum over prefixes, biased low on few samples), enough for the selector
 #: to keep frames local just where every call still paid.
 CALIBRATION_IMAGES = ("calibration", 4000, 12000)
+
+
+def card_entry(cal: Calibration, images: tuple[str, int, int],
+               file: str = "selector_calibration.json") -> dict[str, Any]:
+    """The model card's ``selector_calibration`` section for ``cal``, fitted on ``images`` and saved as ``file``."""
+    return {"file": file, "images": list(images), "feature": cal.table.feature if cal.table else None,
+            "source": cal.table.source if cal.table else None}
 
 
 def flip_outputs(y: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -38,12 +38,11 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 __all__ = ["DEFAULT_CLIENTS", "DEFAULT_ROBOTS", "DEFAULT_SERVERS", "ROUTER_SANS", "SERVER_ALIASES", "SERVER_SANS",
-           "SiteCerts",
-           "make_certs", "make_robot_tokens", "main"]
+           "SiteCerts", "make_certs", "make_robot_tokens", "main"]
 
 #: Names a router is reached by here and in docker-compose.yml (its services zenoh, edge and cloud).
 ROUTER_SANS = ("localhost", "127.0.0.1", "zenoh", "edge", "cloud")
@@ -221,9 +220,11 @@ def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_
                 _sign(tmp, ca, ca_key, cert, key, cn, sans, usage, days)
                 made.append(cert.name)
             os.chmod(key, 0o640 if group_readable else 0o600)
-    new_robots = make_robot_tokens(folder / "robot-tokens.txt", robots, group_readable=group_readable) if robots \
-        else []
-    return SiteCerts(folder, tuple(clients), tuple(made), tuple(servers), tuple(new_robots))
+    site = SiteCerts(folder, tuple(clients), tuple(made), tuple(servers))
+    if not robots:
+        return site
+    new_robots = make_robot_tokens(site.robot_tokens, robots, group_readable=group_readable)
+    return replace(site, new_robots=tuple(new_robots))
 
 
 def make_robot_tokens(path: str | os.PathLike[str], robots: Sequence[str], *,
