@@ -35,6 +35,7 @@ from serving.zenoh_util import (
     results_key,
     security_from_args,
     setting_flag,
+    wait_matched,
 )
 
 __all__ = ["RobotStream", "main", "run_stream"]
@@ -125,7 +126,12 @@ def run_stream(session: Any, robot: str, frames: Iterator[tuple[bytes, dict[str,
     sub = session.declare_subscriber(results_key(robot), stream.on_result)
     pub = session.declare_publisher(frames_key(robot))
     try:
-        time.sleep(0.3)  # let the subscription reach the edge before the first frame
+        # a declared publisher drops what it puts before it knows of a matching subscriber: the first
+        # frames of a run would be lost uncounted if the robot published before the edge's subscription
+        # had reached it (through the router, over TLS, that takes a variable while)
+        if not wait_matched(pub, timeout):
+            print(f"edgecloud-robot: warning: no subscriber on {frames_key(robot)} after {timeout:g} s; "
+                  "publishing anyway", file=sys.stderr)
         period = 1.0 / fps
         start = time.perf_counter()
         k = 0

@@ -20,7 +20,7 @@ from typing import Any
 
 from loadtest.generator import Load, Record, drive, parse_answer
 from loadtest.stream import Frame
-from serving.zenoh_util import FrameHeader, frames_key, results_key
+from serving.zenoh_util import FrameHeader, frames_key, results_key, wait_matched
 
 __all__ = ["UNANSWERED", "run_zenoh_load"]
 
@@ -57,6 +57,9 @@ async def run_zenoh_load(session: Any, robot: str, frames: Sequence[Frame], load
 
     sub = session.declare_subscriber(results_key(robot), on_result)
     pub = session.declare_publisher(frames_key(robot))
+    # a frame put before the publisher knows of the edge's subscriber is dropped at the source: wait for the
+    # subscriber (without one, the frames go out anyway and are counted unanswered)
+    await asyncio.to_thread(wait_matched, pub, answer_timeout)
     start = time.perf_counter() if t0 is None else t0
 
     def send(seq: int, scheduled: float) -> asyncio.Future[tuple[dict[str, Any], float]]:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import KW_ONLY, dataclass
 from pathlib import Path
@@ -47,6 +48,7 @@ __all__ = [
     "security_from_args",
     "setting_flag",
     "telemetry_key",
+    "wait_matched",
 ]
 
 PREFIX = "edgecloud"
@@ -374,3 +376,15 @@ def setting_flag(setting: str) -> str:
     if setting == "password":
         return f"--password-file (or {PASSWORD_ENV})"
     return "--" + setting.replace("_", "-")
+
+
+def wait_matched(pub: Any, timeout: float) -> bool:
+    """Wait until ``pub`` knows of a matching subscriber, for at most ``timeout`` seconds; whether it does.
+    A declared publisher drops what it puts before then (its subscribers' declarations reach it through the
+    router, asynchronously), so a stream waits for this before its first frame."""
+    deadline = time.monotonic() + timeout
+    while not pub.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
