@@ -41,7 +41,7 @@ from selector import (
     stream_losses,
 )
 from selector.benchmark import Summary
-from selector.ranking import sweep_apgr
+from selector.ranking import best_threshold, sweep_apgr
 
 __all__ = ["ACCOUNTINGS", "PAPER", "TaxiNetResult", "evaluate_offline", "lambda_sweep", "selectors"]
 
@@ -164,7 +164,9 @@ def lambda_sweep(
 
     Returns ``points`` (one row per lambda: per policy its total reward, mean loss, mean cost and slow share,
     and the selector's improvement over the best of Fast, Slow and Random with the bootstrap std of that
-    difference), ``apgr`` of the selector's and the oracle's curves, and the fixed policies' losses.
+    difference; ``ceiling``: the best cut in the order of the selectors' score, chosen in hindsight, which
+    bounds what any table keyed on that score earns), ``apgr`` of the selector's and the oracle's curves, and
+    the fixed policies' losses.
     """
     reference = ACCOUNTINGS[accounting][0]
     yf, ys, yt = pairs["y_fast"], pairs["y_slow"], pairs["y_true"]
@@ -173,6 +175,7 @@ def lambda_sweep(
     sel = dict(selectors(cal, cal_pairs))
     names = [k for k in ("selector:empirical", "selector:empirical(theorem1)") if k in sel]
     oracle = OraclePolicy(reference=reference)
+    feature = cal.table.feature.removeprefix("score:") if cal.table is not None else ""
     rng = np.random.default_rng(seed)
     boot = rng.integers(0, yf.shape[0], size=(100, yf.shape[0]))  # one set of resamples for every point
     rows = []
@@ -192,14 +195,22 @@ def lambda_sweep(
             for k, r in scored.items()}}
         best = max(("fast", "slow", "random"), key=lambda k: row["policies"][k]["total_reward"])
         r_best = row["policies"][best]["total_reward"]
+        r_oracle = row["policies"]["oracle"]["total_reward"]
+        if feature in scores:  # the best that any table keyed on the selectors' score could do here
+            delta = scored["slow"].reward - scored["fast"].reward
+            cut = score_actions("ceiling", best_threshold(scores[feature], delta).astype(np.int8), yf, ys, costs,
+                                w, loss_fast=lf, loss_slow=ls)
+            r_cut = float(cut.reward.sum())
+            row["ceiling"] = {"score": feature, "total_reward": r_cut, "slow_share": float(cut.actions.mean()),
+                              "best_fixed": best, "improvement": (r_cut - r_best) / abs(r_best) if r_best else 0.0,
+                              "gap_to_oracle": (r_oracle - r_cut) / abs(r_oracle)}
         for k in names:
             r_sel = row["policies"][k]["total_reward"]
             diff = scored[k].reward - scored[best].reward
             row.setdefault("vs_best_fixed", {})[k] = {
                 "best_fixed": best, "improvement": (r_sel - r_best) / abs(r_best) if r_best else 0.0,
                 "difference": r_sel - r_best, "difference_std": _bootstrap_std(diff, bootstrap, rng),
-                "gap_to_oracle": (row["policies"]["oracle"]["total_reward"] - r_sel)
-                / abs(row["policies"]["oracle"]["total_reward"])}
+                "gap_to_oracle": (r_oracle - r_sel) / abs(r_oracle)}
         rows.append(row)
     loss_fast, loss_slow = float(lf.mean()), float(ls.mean())
     apgr = {k: sweep_apgr([(r["policies"][k]["slow_share"], r["policies"][k]["mean_loss"]) for r in rows],
@@ -219,7 +230,7 @@ def sweep_checks(sweep: dict[str, Any], selector: str = "selector:empirical", *,
     band = [r for r in rows if oracle_band[0] <= r["policies"]["oracle"]["slow_share"] <= oracle_band[1]]
     at_band = [{"lam": r["lam"], "oracle_slow_share": r["policies"]["oracle"]["slow_share"],
                 "selector_slow_share": r["policies"][selector]["slow_share"],
-                **r["vs_best_fixed"][selector]} for r in band]
+                **r["vs_best_fixed"][selector], "ceiling": r.get("ceiling")} for r in band]
     return {"selector": selector, "apgr": sweep["apgr"][selector], "apgr_oracle": sweep["apgr"]["oracle"],
             "worst_lam": worst["lam"], "worst_difference": v["difference"],
             "worst_difference_in_std": v["difference"] / max(v["difference_std"], 1e-300),

@@ -14,6 +14,9 @@ functions measure that order:
 * :func:`sparsification` and :func:`ause`: the sparsification error curve of uncertainty estimation (Ilg et
   al., 2018): the mean gain of the frames *kept* after removing the top share by score, normalized by the
   mean over all frames, and the area between it and the same curve in the ideal order (0 is perfect);
+* :func:`best_threshold`: the most that offloading the top of the score's order can earn in hindsight (the
+  best cut, chosen knowing every frame's reward), the ceiling of any selector that keys a monotone table on
+  the score;
 * :func:`sweep_apgr`: the same area for a policy swept over its operating points (a lambda sweep), from
   the mean loss and slow-call share at each point.
 
@@ -41,6 +44,7 @@ __all__ = [
     "RankingReport",
     "apgr",
     "ause",
+    "best_threshold",
     "headroom_recovered",
     "offload_curve",
     "rank_report",
@@ -141,6 +145,29 @@ def ause(score: ArrayLike, gain: ArrayLike, *, points: int = 100) -> float:
     _, y_ideal = sparsification(gain, gain, points=points)
     # the shares are evenly spaced over [0, 1): the mean difference is the area
     return float(np.mean(y - y_ideal))
+
+
+def best_threshold(score: ArrayLike, delta: ArrayLike) -> NDArray[np.bool_]:
+    """The offloading mask of the best cut in the score's order, chosen in hindsight.
+
+    ``delta`` is what offloading each frame changes in reward (the slow answer's reward minus the fast
+    one's, costs included). Offloading the ``k`` highest-scored frames earns the sum of their ``delta``; the
+    mask is that of the best ``k`` (0 when no cut earns anything). A selector whose expected-gap table is
+    monotone in the score offloads the frames above some cut at every lambda, so no calibration of the score
+    earns more than this: what a selector loses to the oracle beyond it is the score's ranking, not its table.
+
+    >>> best_threshold(np.array([3.0, 2.0, 1.0]), np.array([1.0, -0.5, 2.0])).tolist()
+    [True, True, True]
+    >>> best_threshold(np.array([3.0, 2.0, 1.0]), np.array([1.0, -2.0, 0.5])).tolist()
+    [True, False, False]
+    """
+    s, d = _pair(score, delta)
+    order = _order(s)
+    cum = np.concatenate([[0.0], np.cumsum(d[order])])
+    k = int(np.argmax(cum))  # the first of equal maxima: the fewest calls
+    mask = np.zeros(s.size, dtype=bool)
+    mask[order[:k]] = True
+    return mask
 
 
 @dataclass(frozen=True)

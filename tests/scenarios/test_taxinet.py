@@ -94,6 +94,12 @@ def test_the_lambda_sweep_grades_and_its_checks_read_it(scored):
     assert c["apgr"] == sweep["apgr"]["selector:empirical"] and not c["worse_beyond_noise"]
     for r in c["at_oracle_band"]:
         assert 0.35 <= r["oracle_slow_share"] <= 0.5 and r["improvement"] > 0 and r["gap_to_oracle"] >= 0
+    for r in sweep["points"]:  # the hindsight cut on the score bounds the selector and is bounded by the oracle
+        p = r["policies"]
+        assert p["selector:empirical"]["total_reward"] <= r["ceiling"]["total_reward"] + 1e-9
+        assert r["ceiling"]["total_reward"] <= p["oracle"]["total_reward"] + 1e-9
+        assert r["ceiling"]["total_reward"] >= max(p["fast"]["total_reward"], p["slow"]["total_reward"]) - 1e-9
+        assert r["ceiling"]["score"] == "gap_head"
     for r in sweep["points"]:
         lo, hi = r["policies"]["selector:empirical"]["loss_ci"]
         assert 0 <= lo <= r["policies"]["selector:empirical"]["mean_loss"] <= hi
