@@ -51,9 +51,10 @@ rover: install
 
 ## certs: a site CA, the Zenoh router's certificate (SANs localhost, 127.0.0.1, zenoh, edge, cloud), client
 ## certificates (edge, cloud, robot1 unless CERT_ARGS names others), the HTTPS certificates of the edge and the
-## cloud (edge-https.pem, cloud-https.pem) and the robots' HTTP tokens (robot-tokens.txt) in $(CERTS_DIR)/, the
-## keys readable by your group (docker-compose.yml's containers get it: EDGECLOUD_GID); run again, it keeps what
-## is valid
+## cloud (edge-https.pem, cloud-https.pem), the robots' HTTP tokens (robot-tokens.txt), the Zenoh users'
+## passwords (zenoh-users.txt, zenoh-<user>.password) and the router's access control (zenoh-acl.json5) in
+## $(CERTS_DIR)/, the keys readable by your group (docker-compose.yml's containers get it: EDGECLOUD_GID); run
+## again, it keeps what is valid
 certs:
 	$(PYTHON) -m serving.certs --out $(CERTS_DIR) --group-readable $(CERT_ARGS)
 

@@ -1,6 +1,9 @@
 # edgecloud on Docker: a Zenoh router, the cloud tier and the edge tier; the robot stream is a profile.
-# Every link is TLS and the edge admits only its robots. One command makes the site's CA, the router's and
-# the services' certificates and the robots' tokens (./certs; EDGECLOUD_CERTS for another folder):
+# Every link is TLS and the edge admits only its robots. The Zenoh router takes only the site's users (edge,
+# cloud, robot1), each with its password, and its access control lets a robot put only its own frames and
+# read only its own answers. One command makes the site's CA, the router's and the services' certificates,
+# the robots' tokens, the Zenoh users' passwords and the access control (./certs; EDGECLOUD_CERTS for
+# another folder; CERT_ARGS="--robot robot1 --robot robot2" for more robots):
 #   make certs
 #   export EDGECLOUD_CLOUD_TOKEN=$(openssl rand -hex 24) EDGECLOUD_GID=$(id -g)
 #   docker compose up --build -d
@@ -41,15 +44,22 @@ secrets:
   edge_cert: {file: "${EDGECLOUD_CERTS:-./certs}/edge-https.pem"}
   edge_key: {file: "${EDGECLOUD_CERTS:-./certs}/edge-https.key"}
   robot_tokens: {file: "${EDGECLOUD_CERTS:-./certs}/robot-tokens.txt"}
+  zenoh_users: {file: "${EDGECLOUD_CERTS:-./certs}/zenoh-users.txt"}
+  zenoh_acl: {file: "${EDGECLOUD_CERTS:-./certs}/zenoh-acl.json5"}
+  zenoh_edge: {file: "${EDGECLOUD_CERTS:-./certs}/zenoh-edge.password"}
+  zenoh_cloud: {file: "${EDGECLOUD_CERTS:-./certs}/zenoh-cloud.password"}
+  zenoh_robot1: {file: "${EDGECLOUD_CERTS:-./certs}/zenoh-robot1.password"}
 
 services:
   zenoh:
     image: ${EDGECLOUD_ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
     <<: *group
-    command: ["--listen", "tls/0.0.0.0:7447", "--no-multicast-scouting",
+    # the site's access control as zenohd's configuration file; TLS and the users' passwords by --cfg
+    command: ["-c", "/run/secrets/zenoh_acl", "--listen", "tls/0.0.0.0:7447", "--no-multicast-scouting",
               "--cfg", 'transport/link/tls/listen_certificate:"/run/secrets/router_cert"',
-              "--cfg", 'transport/link/tls/listen_private_key:"/run/secrets/router_key"']
-    secrets: [router_cert, router_key]
+              "--cfg", 'transport/link/tls/listen_private_key:"/run/secrets/router_key"',
+              "--cfg", 'transport/auth/usrpwd/dictionary_file:"/run/secrets/zenoh_users"']
+    secrets: [router_cert, router_key, zenoh_users, zenoh_acl]
     ports: ["7447:7447"]
     restart: unless-stopped
 
@@ -71,7 +81,9 @@ services:
       EDGECLOUD_CLOUD_ZENOH_MODE: client
       EDGECLOUD_CLOUD_ZENOH_CONNECT: '["tls/zenoh:7447"]'
       EDGECLOUD_CLOUD_ZENOH_TLS_ROOT_CA: /run/secrets/ca
-    secrets: [ca, cloud_cert, cloud_key]
+      EDGECLOUD_CLOUD_ZENOH_USER: cloud
+      EDGECLOUD_CLOUD_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_cloud
+    secrets: [ca, cloud_cert, cloud_key, zenoh_cloud]
     ports: ["8001:8001", "127.0.0.1:9001:9001"]
     depends_on:
       zenoh: {condition: service_started}
@@ -134,7 +146,9 @@ services:
       EDGECLOUD_EDGE_ZENOH_MODE: client
       EDGECLOUD_EDGE_ZENOH_CONNECT: '["tls/zenoh:7447"]'
       EDGECLOUD_EDGE_ZENOH_TLS_ROOT_CA: /run/secrets/ca
-    secrets: [ca, edge_cert, edge_key, robot_tokens]
+      EDGECLOUD_EDGE_ZENOH_USER: edge
+      EDGECLOUD_EDGE_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_edge
+    secrets: [ca, edge_cert, edge_key, robot_tokens, zenoh_edge]
     ports: ["8000:8000", "127.0.0.1:9000:9000"]
     depends_on:
       cloud: {condition: service_healthy}
@@ -153,8 +167,9 @@ services:
     build: {<<: *build, target: edge}
     <<: *group
     command: ["edgecloud-robot", "--mode", "client", "--connect", "tls/zenoh:7447", "--tls-root-ca",
-              "/run/secrets/ca", "--frames", "300", "--fps", "10"]
-    secrets: [ca]
+              "/run/secrets/ca", "--robot", "robot1", "--user", "robot1", "--password-file",
+              "/run/secrets/zenoh_robot1", "--frames", "300", "--fps", "10"]
+    secrets: [ca, zenoh_robot1]
     depends_on:
       edge: {condition: service_healthy}
 

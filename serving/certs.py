@@ -18,13 +18,23 @@ writes into ``--out``:
     robot-tokens.txt          ``id:token`` lines, one random token per ``--robot`` (default robot1): the
                               edge's ``robot_tokens_file``, and what a load test presents
                               (``edgecloud-loadtest --robot-token-file``)
+    zenoh-users.txt           ``user:password`` lines for the Zenoh router's user/password authentication
+                              (its ``transport/auth/usrpwd/dictionary_file``): the edge, the cloud and every
+                              robot
+    zenoh-<user>.password     each of those users' password alone, what that participant mounts
+                              (``ZENOH_PASSWORD_FILE``, ``edgecloud-robot --password-file``)
+    zenoh-acl.json5           the router's access control for those robots (:func:`serving.zenoh_acl.site_acl`:
+                              a robot puts only its own frames and reads only its own answers; deny by
+                              default), a zenohd configuration file (``zenohd -c``)
 
-It is idempotent: the CA is made only when missing, a robot keeps its token, and a certificate is kept while
+It is idempotent: the CA is made only when missing, a robot keeps its token and a Zenoh user its password
+(the access control then covers every robot of ``zenoh-users.txt``), and a certificate is kept while
 it is signed by that CA, matches its key, carries the names asked for and is valid for 30 more days;
-otherwise it is made again. Keys are EC P-256, written with mode 0600 (so is the token file). With
-``--group-readable`` the leaves' keys and the token file are 0640 (the CA's key stays 0600), for services
-that run as another user of the same group: docker-compose.yml gives its containers the group
-``EDGECLOUD_GID`` (``group_add``), as Debian's ``ssl-cert`` group shares keys with daemons.
+otherwise it is made again. Keys are EC P-256, written with mode 0600 (so are the token and password
+files). With ``--group-readable`` the leaves' keys, the token and the password files are 0640 (the CA's
+key stays 0600), for services that run as another user of the same group: docker-compose.yml gives its
+containers the group ``EDGECLOUD_GID`` (``group_add``), as Debian's ``ssl-cert`` group shares keys with
+daemons.
 """
 
 from __future__ import annotations
@@ -42,7 +52,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 __all__ = ["DEFAULT_CLIENTS", "DEFAULT_ROBOTS", "DEFAULT_SERVERS", "ROUTER_SANS", "SERVER_ALIASES", "SERVER_SANS",
-           "SiteCerts", "make_certs", "make_robot_tokens", "main"]
+           "SERVICE_USERS", "SiteCerts", "make_certs", "make_robot_tokens", "make_zenoh_users", "main"]
 
 #: Names a router is reached by here and in docker-compose.yml (its services zenoh, edge and cloud).
 ROUTER_SANS = ("localhost", "127.0.0.1", "zenoh", "edge", "cloud")
@@ -52,6 +62,8 @@ DEFAULT_CLIENTS = ("edge", "cloud", "robot1")
 DEFAULT_SERVERS = ("edge", "cloud")
 #: The robots that get an HTTP token in ``robot-tokens.txt``.
 DEFAULT_ROBOTS = ("robot1",)
+#: The Zenoh users of the site's services (the robots are the other users of ``zenoh-users.txt``).
+SERVICE_USERS = ("edge", "cloud")
 SERVER_SANS = ("localhost", "127.0.0.1")
 #: Other compose services that serve with a server's certificate: the cloud on Ray Serve (profile ray).
 SERVER_ALIASES = {"cloud": ("cloud-ray",)}
@@ -98,6 +110,20 @@ class SiteCerts:
     def robot_tokens(self) -> Path:
         """The robots' ``id:token`` file (:func:`make_robot_tokens`)."""
         return self.folder / "robot-tokens.txt"
+
+    @property
+    def zenoh_users(self) -> Path:
+        """The Zenoh router's ``user:password`` dictionary (:func:`make_zenoh_users`)."""
+        return self.folder / "zenoh-users.txt"
+
+    def zenoh_password(self, user: str) -> Path:
+        """The file that holds Zenoh user ``user``'s password alone."""
+        return self.folder / f"zenoh-{user}.password"
+
+    @property
+    def zenoh_acl(self) -> Path:
+        """The router's access control for the site's robots (a zenohd configuration file)."""
+        return self.folder / "zenoh-acl.json5"
 
 
 def _openssl(*args: str, input: bytes | None = None) -> subprocess.CompletedProcess[bytes]:
@@ -193,6 +219,7 @@ def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_
         _check_name("client", name)
     for name in servers:
         _check_name("server", name)
+    _check_robots(robots)
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     ca, ca_key = folder / "ca.pem", folder / "ca.key"
@@ -224,7 +251,52 @@ def make_certs(out: str | os.PathLike[str], *, clients: Sequence[str] = DEFAULT_
     if not robots:
         return site
     new_robots = make_robot_tokens(site.robot_tokens, robots, group_readable=group_readable)
+    make_zenoh_users(site, robots, group_readable=group_readable)
     return replace(site, new_robots=tuple(new_robots))
+
+
+def _read_pairs(path: Path) -> list[tuple[str, str]]:
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            name, _, value = line.partition(":")
+            out.append((name.strip(), value.strip()))
+    return out
+
+
+def _check_robots(robots: Sequence[str]) -> None:
+    for name in robots:
+        _check_name("robot", name)
+        if ":" in name or name in SERVICE_USERS:
+            raise ValueError(f"robot name {name!r} must not hold a colon nor be one of {', '.join(SERVICE_USERS)}")
+
+
+def make_zenoh_users(site: SiteCerts, robots: Sequence[str], *, group_readable: bool = False) -> list[str]:
+    """Give the services' users (:data:`SERVICE_USERS`) and every robot of ``robots`` a Zenoh password (24 random
+    url-safe bytes) in ``zenoh-users.txt`` unless they have one, write each user's ``zenoh-<user>.password``, and
+    the access control of every robot in the file to ``zenoh-acl.json5``. Returns the users that got a password."""
+    from serving.zenoh_acl import site_acl, write_acl
+
+    _check_robots(robots)
+    pairs = _read_pairs(site.zenoh_users)
+    have = dict(pairs)
+    new = [u for u in dict.fromkeys([*SERVICE_USERS, *robots]) if u not in have]
+    pairs += [(u, secrets.token_urlsafe(24)) for u in new]
+    mode = 0o640 if group_readable else 0o600
+    if new:
+        _write_private(site.zenoh_users, "".join(f"{u}:{pw}\n" for u, pw in pairs).encode())
+    os.chmod(site.zenoh_users, mode)
+    for user, pw in pairs:
+        path = site.zenoh_password(user)
+        if not path.is_file() or path.read_text(encoding="utf-8").strip() != pw:
+            _write_private(path, (pw + "\n").encode())
+        os.chmod(path, mode)
+    write_acl(site.zenoh_acl, site_acl([u for u, _ in pairs if u not in SERVICE_USERS]),
+              header="made by make certs (python -m serving.certs) for the robots of zenoh-users.txt;\n"
+                     "a zenohd configuration file: zenohd -c zenoh-acl.json5")
+    return new
 
 
 def make_robot_tokens(path: str | os.PathLike[str], robots: Sequence[str], *,
@@ -262,8 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--server-san", action="append", default=[], metavar="NAME",
                    help="another DNS name or IP address of every HTTPS server (repeatable)")
     p.add_argument("--robot", action="append", metavar="NAME",
-                   help="a robot that gets an HTTP token in robot-tokens.txt (repeatable; default "
-                   f"{' '.join(DEFAULT_ROBOTS)}); robots already there keep theirs")
+                   help="a robot that gets an HTTP token in robot-tokens.txt and a Zenoh password in zenoh-users.txt "
+                   f"(repeatable; default {' '.join(DEFAULT_ROBOTS)}); robots already there keep theirs")
     p.add_argument("--group-readable", action="store_true",
                    help="leaf keys mode 0640 instead of 0600, for containers that run as another user in your "
                    "group (docker-compose.yml: EDGECLOUD_GID); the CA's key stays 0600")

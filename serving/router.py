@@ -18,8 +18,14 @@ file can configure TLS for either image:
         --cfg 'transport/link/tls/listen_private_key:"/certs/router.key"'
 
 The TLS paths given so (``listen_certificate``, ``listen_private_key``, ``root_ca_certificate``,
-``enable_mtls``) are the settings ``--tls-cert``, ``--tls-key``, ``--tls-root-ca`` and ``--tls-mtls`` set,
-checked the same way; any other key goes into the configuration as it is.
+``enable_mtls``) and ``transport/auth/usrpwd/dictionary_file`` are the settings ``--tls-cert``, ``--tls-key``,
+``--tls-root-ca``, ``--tls-mtls`` and ``--auth-dictionary`` set, checked the same way; any other key goes into
+the configuration as it is. ``-c FILE`` is zenohd's configuration file, applied first; an ``access_control``
+block in it is checked as ``--acl``'s. So the site's authentication and access control (``make certs``
+writes ``zenoh-users.txt`` and ``zenoh-acl.json5``) reach either router the same way:
+
+    edgecloud-zenoh-router -c certs/zenoh-acl.json5 --listen tls/0.0.0.0:7447 \
+        --cfg 'transport/auth/usrpwd/dictionary_file:"certs/zenoh-users.txt"' --cfg ...
 """
 
 from __future__ import annotations
@@ -60,6 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
                           help="scout for peers by UDP multicast on the local network")
     p.set_defaults(multicast=False)
     add_security_args(p, router=True)
+    p.add_argument("-c", "--config", type=Path, metavar="PATH",
+                   help="zenohd's: a zenoh configuration file (JSON5), applied first; the flags and --cfg go on top. "
+                        "Its access_control block, if any, is checked like --acl's (make certs writes one, "
+                        "zenoh-acl.json5)")
     p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE", type=_cfg,
                    help="zenohd's: a JSON5 VALUE at the configuration path KEY, such as "
                         "'transport/link/tls/listen_certificate:\"/certs/router.pem\"' (repeatable)")
@@ -72,6 +82,7 @@ _CFG_SETTINGS: dict[str, tuple[str, type]] = {
     "transport/link/tls/listen_private_key": ("tls_key", str),
     "transport/link/tls/root_ca_certificate": ("tls_root_ca", str),
     "transport/link/tls/enable_mtls": ("tls_mtls", bool),
+    "transport/auth/usrpwd/dictionary_file": ("auth_dictionary", str),
 }
 
 
@@ -103,6 +114,21 @@ def _cfg_settings(pairs: Sequence[tuple[str, str]]) -> tuple[dict[str, Any], lis
     return settings, rest
 
 
+def _config_file(path: Path) -> tuple[Any, bool]:
+    """zenohd's ``-c``: the file's configuration, and whether it holds an ``access_control`` block."""
+    import zenoh
+
+    if not path.is_file():
+        raise ZenohSettingError("config", f"no file at {path}")
+    try:
+        conf = zenoh.Config.from_file(str(path))
+        block = json.loads(conf.get_json("access_control"))
+    except Exception as exc:  # zenoh's own error type: JSON5 syntax or a schema violation
+        raise ZenohSettingError("config", f"{path} is not a zenoh configuration file: "
+                                f"{str(exc).split(' at /')[0]}") from None
+    return conf, bool(block.get("enabled"))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     listen = args.listen or ["tcp/0.0.0.0:7447"]
@@ -117,9 +143,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name, value in from_cfg.items():
             if security.get(name) not in (None, False) and security[name] != value:
                 raise ZenohSettingError(name, "given twice, by its flag and by --cfg, with different values")
+        base = None
+        if args.config is not None:
+            base, has_acl = _config_file(args.config)
+            if has_acl:
+                if security.get("acl") is not None:
+                    raise ZenohSettingError("acl", f"given twice: by --acl and in {args.config}")
+                security["acl"] = args.config
         settings = ZenohSettings("router", connect=tuple(args.connect), listen=tuple(listen),
                                  multicast_scouting=args.multicast, **{**security, **from_cfg})
-        conf = make_config(settings)  # reads and checks the ACL file
+        conf = make_config(settings, base)  # reads and checks the ACL file
     except ZenohSettingError as exc:
         print(f"edgecloud-zenoh-router: error: {exc.named(setting_flag(exc.setting))}", file=sys.stderr)
         return 2

@@ -11,7 +11,7 @@ from pydantic import Field, FilePath, SecretStr, field_validator, model_validato
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from serving.http import SERVER_KEEP_ALIVE_S
-from serving.zenoh_util import ZenohSettingError, ZenohSettings
+from serving.zenoh_util import ZenohSettingError, ZenohSettings, read_password_file
 
 __all__ = ["ServiceSettings"]
 
@@ -52,6 +52,8 @@ class ServiceSettings(BaseSettings):
     zenoh_user: str | None = Field(None, description="username for the router's user/password authentication "
                                    "(and its access control's subject)")
     zenoh_password: SecretStr | None = Field(None, description="password of zenoh_user; never logged")
+    zenoh_password_file: Path | None = Field(None, description="a file holding zenoh_user's password alone (a "
+                                             "compose or Kubernetes secret), instead of zenoh_password")
     zenoh_auth_dictionary: Path | None = Field(None, description="user:password file, when this service is the "
                                                "router others connect to")
     zenoh_acl: Path | None = Field(None, description="JSON5 access_control file, when this service is the router")
@@ -91,8 +93,16 @@ class ServiceSettings(BaseSettings):
 
     @property
     def zenoh(self) -> ZenohSettings:
+        password = self.zenoh_password
+        if self.zenoh_password_file is not None:
+            if password is not None:
+                raise ZenohSettingError("password_file", "zenoh_password and zenoh_password_file are exclusive")
+            try:
+                password = read_password_file(self.zenoh_password_file)
+            except ZenohSettingError as exc:
+                raise ZenohSettingError("password_file", exc.problem) from None
         return ZenohSettings(self.zenoh_mode, tuple(self.zenoh_connect), tuple(self.zenoh_listen),
                              tls_root_ca=self.zenoh_tls_root_ca, tls_cert=self.zenoh_tls_cert,
                              tls_key=self.zenoh_tls_key, tls_mtls=self.zenoh_tls_mtls, user=self.zenoh_user,
-                             password=self.zenoh_password, auth_dictionary=self.zenoh_auth_dictionary,
+                             password=password, auth_dictionary=self.zenoh_auth_dictionary,
                              acl=self.zenoh_acl)

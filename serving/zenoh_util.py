@@ -25,9 +25,10 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import KW_ONLY, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from pydantic import SecretStr
+if TYPE_CHECKING:  # pydantic is imported where a password is wrapped: the key names stay stdlib-only
+    from pydantic import SecretStr
 
 __all__ = [
     "CLOUD_TELEMETRY",
@@ -43,6 +44,7 @@ __all__ = [
     "frames_key",
     "load_acl",
     "make_config",
+    "read_password_file",
     "results_key",
     "robot_from_key",
     "security_from_args",
@@ -201,6 +203,8 @@ class ZenohSettings:
             if value is not None and not isinstance(value, Path):
                 object.__setattr__(self, name, Path(value))
         if isinstance(self.password, str):  # never keep a bare str that a repr would show
+            from pydantic import SecretStr
+
             object.__setattr__(self, "password", SecretStr(self.password))
         self._validate()
 
@@ -283,8 +287,9 @@ def load_acl(path: str | os.PathLike[str]) -> dict[str, Any]:
     return dict(block)
 
 
-def make_config(s: ZenohSettings) -> Any:
-    """A ``zenoh.Config`` from the settings (multicast scouting off unless asked for).
+def make_config(s: ZenohSettings, base: Any = None) -> Any:
+    """A ``zenoh.Config`` from the settings (multicast scouting off unless asked for), set on top of ``base``
+    (a ``zenoh.Config``, such as a configuration file's; a new one by default).
 
     The config holds the password in clear (zenoh reads it from there): never log it or its ``str``.
     """
@@ -293,7 +298,7 @@ def make_config(s: ZenohSettings) -> Any:
     def put(key: str, value: object) -> None:
         conf.insert_json5(key, json.dumps(value))
 
-    conf = zenoh.Config()
+    conf = zenoh.Config() if base is None else base
     put("mode", s.mode)
     if s.connect:
         put("connect/endpoints", list(s.connect))
@@ -349,18 +354,28 @@ def add_security_args(p: argparse.ArgumentParser, *, router: bool = False) -> No
                        help="JSON5 file with an access_control block (edgecloud-zenoh-acl writes one)")
 
 
+def read_password_file(path: str | os.PathLike[str]) -> SecretStr:
+    """The password a file holds alone on one line (a trailing newline is dropped); :class:`ZenohSettingError`
+    (setting ``password``) for a missing file or one of several lines."""
+    from pydantic import SecretStr
+
+    p = Path(path)
+    _check_file("password", p)
+    text = p.read_text().rstrip("\r\n")
+    if "\n" in text or not text:
+        raise ZenohSettingError("password", f"{p} must hold the password alone, on one line")
+    return SecretStr(text)
+
+
 def security_from_args(args: argparse.Namespace, environ: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Keyword arguments of :class:`ZenohSettings` from the flags of :func:`add_security_args`; the password
     from ``--password-file`` or, with ``--user``, from :data:`PASSWORD_ENV`."""
+    from pydantic import SecretStr
+
     env = os.environ if environ is None else environ
     password: SecretStr | None = None
     if args.password_file is not None:
-        path = Path(args.password_file)
-        _check_file("password", path)
-        text = path.read_text().rstrip("\r\n")
-        if "\n" in text:
-            raise ZenohSettingError("password", f"{path} must hold the password alone, on one line")
-        password = SecretStr(text)
+        password = read_password_file(args.password_file)
     elif args.user is not None and PASSWORD_ENV in env:
         password = SecretStr(env[PASSWORD_ENV])
     kw: dict[str, Any] = {"tls_root_ca": args.tls_root_ca, "tls_cert": args.tls_cert, "tls_key": args.tls_key,

@@ -136,6 +136,9 @@ def test_the_environment_parses_as_the_container_would(name, monkeypatch, site):
     assert settings.host == "0.0.0.0"
     assert settings.tls_cert is not None and settings.tls_cert.name == f"{name}-https.pem"
     assert settings.tls_key is not None and settings.tls_key.name == f"{name}-https.key"
+    z = settings.zenoh  # a site user, with the password of its own secret
+    assert z.user == name and z.password is not None
+    assert z.password.get_secret_value() == secrets[f"/run/secrets/zenoh_{name}"].read_text().strip()
     if name == "edge":
         assert settings.cloud_url == "https://cloud:8001" and settings.cloud_ca is not None
         assert settings.robot_tokens is not None and set(settings.robot_tokens) == {"robot1"}
@@ -172,7 +175,9 @@ def test_the_router_image_takes_the_compose_command_of_the_official_one():
     args = build_parser().parse_args(COMPOSE["services"]["zenoh"]["command"])
     assert args.listen == ["tls/0.0.0.0:7447"] and args.multicast is False
     assert dict(args.cfg) == {"transport/link/tls/listen_certificate": '"/run/secrets/router_cert"',
-                              "transport/link/tls/listen_private_key": '"/run/secrets/router_key"'}
+                              "transport/link/tls/listen_private_key": '"/run/secrets/router_key"',
+                              "transport/auth/usrpwd/dictionary_file": '"/run/secrets/zenoh_users"'}
+    assert str(args.config) == "/run/secrets/zenoh_acl"  # the site's access control, a zenohd config file
     assert COMPOSE["services"]["zenoh"]["image"].startswith("${EDGECLOUD_ZENOH_IMAGE:-eclipse/zenoh:")
 
 

@@ -177,9 +177,10 @@ def _run_stack(compose: Compose, steps: Steps, frame: bytes, runs: Path) -> None
         logs = compose.logs()
         assert SITE.robot_token not in logs and compose.env["EDGECLOUD_CLOUD_TOKEN"] not in logs
 
-    with steps("robot profile: 30 frames over Zenoh"):
+    with steps("robot profile: 30 frames over Zenoh, as robot1 with its password"):
         r = compose("--profile", "robot", "run", "--rm", "robot", "edgecloud-robot", "--mode", "client",
-                    "--connect", "tls/zenoh:7447", "--tls-root-ca", "/run/secrets/ca", "--frames", "30", "--fps",
+                    "--connect", "tls/zenoh:7447", "--tls-root-ca", "/run/secrets/ca", "--robot", "robot1",
+                    "--user", "robot1", "--password-file", "/run/secrets/zenoh_robot1", "--frames", "30", "--fps",
                     "10", "--quiet", timeout=600)
         summary = json.loads(r.stdout[r.stdout.index("{"):])
         # the edge answers every frame it does not replace by a newer one of the same robot (when it falls
@@ -302,15 +303,22 @@ def _kill_the_cloud_mid_stream(compose: Compose, steps: Steps, frame: bytes) -> 
 
 
 def _zenoh_refuses_plain_tcp() -> None:
-    """The router's published port speaks TLS only: a plain tcp/ client cannot open a session."""
+    """The router's published port speaks TLS only, to the site's users: a plain tcp/ client cannot open a
+    session, nor can a TLS client without a user's password or with a wrong one."""
     import zenoh
 
-    from serving.zenoh_util import ZenohSettings, make_config
+    from serving.zenoh_util import ZenohSettings, make_config, read_password_file
 
     with pytest.raises(zenoh.ZError):
         zenoh.open(make_config(ZenohSettings("client", connect=("tcp/127.0.0.1:7447",)))).close()
-    tls = ZenohSettings("client", connect=("tls/localhost:7447",), tls_root_ca=SITE.certs.ca)
-    zenoh.open(make_config(tls)).close()  # and a client that trusts the site's CA can
+    tls = {"connect": ("tls/localhost:7447",), "tls_root_ca": SITE.certs.ca}
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(make_config(ZenohSettings("client", **tls))).close()
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(make_config(ZenohSettings("client", **tls, user="robot1", password="not-its-password"))).close()
+    password = read_password_file(SITE.certs.zenoh_password("robot1"))
+    # and a client that trusts the site's CA, as one of its users, can
+    zenoh.open(make_config(ZenohSettings("client", **tls, user="robot1", password=password))).close()
 
 
 def _wait(cond, timeout: float, what: str) -> None:

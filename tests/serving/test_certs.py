@@ -89,3 +89,26 @@ def test_robot_tokens_are_made_once_per_robot_and_read_by_the_edge(tmp_path, cap
     assert set(again) == {"robot1", "robot2", "robot3"} and again["robot1"] == first["robot1"]
     assert stat.S_IMODE((tmp_path / "robot-tokens.txt").stat().st_mode) == 0o600
     assert main(["--out", str(tmp_path), "--robot", "a:b"]) == 1 and "colon" in capsys.readouterr().err
+
+
+def test_zenoh_users_get_a_password_once_and_the_access_control_covers_every_robot(tmp_path):
+    from serving.certs import SERVICE_USERS
+    from serving.zenoh_util import load_acl, read_password_file
+
+    site = make_certs(tmp_path, clients=[], servers=(), robots=["robot1"], group_readable=True)
+    users = dict(line.split(":", 1) for line in site.zenoh_users.read_text().splitlines())
+    assert set(users) == {*SERVICE_USERS, "robot1"} and len(set(users.values())) == 3
+    for name, pw in users.items():
+        assert read_password_file(site.zenoh_password(name)).get_secret_value() == pw
+        assert stat.S_IMODE(site.zenoh_password(name).stat().st_mode) == 0o640
+    assert stat.S_IMODE(site.zenoh_users.stat().st_mode) == 0o640
+    acl = load_acl(site.zenoh_acl)  # zenoh's own schema check
+    assert [s["usernames"] for s in acl["subjects"]][:1] == [["robot1"]]
+    again = make_certs(tmp_path, clients=[], servers=(), robots=["robot2"])  # a robot more; the others keep theirs
+    after = dict(line.split(":", 1) for line in again.zenoh_users.read_text().splitlines())
+    assert {k: after[k] for k in users} == users and set(after) == {*users, "robot2"}
+    assert stat.S_IMODE(site.zenoh_users.stat().st_mode) == 0o600
+    subjects = [s["usernames"] for s in load_acl(again.zenoh_acl)["subjects"]]
+    assert ["robot1"] in subjects and ["robot2"] in subjects
+    with pytest.raises(ValueError, match="must not hold a colon nor be one of edge, cloud"):
+        make_certs(tmp_path, clients=[], servers=(), robots=["edge"])

@@ -304,6 +304,56 @@ def test_the_router_command_line_runs_a_secured_site(certs, site_files, tmp_path
     assert not any(p in out + err for p in PASSWORDS.values())
 
 
+@needs_openssl
+def test_the_router_runs_make_certs_site_as_compose_runs_it(tmp_path):
+    """zenohd's command line of docker-compose.yml (``-c`` the access control, the users' dictionary by
+    ``--cfg``) over the files of ``make certs``: only the site's users connect, each with its password file,
+    and robot2 can put neither robot1's frames nor read robot1's answers."""
+    from serving.certs import make_certs
+    from serving.zenoh_util import read_password_file
+
+    site = make_certs(tmp_path, robots=["robot1", "robot2"])
+    ep = tls_endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "serving.router", "-c", str(site.zenoh_acl), "--listen", ep,
+                             "--no-multicast-scouting",
+                             "--cfg", f'transport/link/tls/listen_certificate:"{site.router_cert}"',
+                             "--cfg", f'transport/link/tls/listen_private_key:"{site.router_key}"',
+                             "--cfg", f'transport/auth/usrpwd/dictionary_file:"{site.zenoh_users}"'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def user(name: str) -> ZenohSettings:
+        return ZenohSettings("client", connect=(ep,), tls_root_ca=site.ca, user=name,
+                             password=read_password_file(site.zenoh_password(name)))
+
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert f"users of {site.zenoh_users}, access control {site.zenoh_acl}" in line, line
+        assert refused(ZenohSettings("client", connect=(ep,), tls_root_ca=site.ca))
+        assert refused(ZenohSettings("client", connect=(ep,), tls_root_ca=site.ca, user="robot1",
+                                     password=read_password_file(site.zenoh_password("robot2"))))
+        frames, answers1, answers2 = Sink(), Sink(), Sink()
+        with session(user("edge")) as edge, session(user("robot1")) as robot1, session(user("robot2")) as robot2:
+            edge.declare_subscriber(frames_key("*"), frames)
+            robot1.declare_subscriber(results_key("robot1"), answers1)
+            robot2.declare_subscriber(results_key("robot1"), answers2)  # another robot's answers: not granted
+            pub1 = robot1.declare_publisher(frames_key("robot1"))
+            assert until_delivered(lambda: pub1.put(b"frame"), frames, b"frame")
+            robot2.put(frames_key("robot1"), b"forged")
+            pub1.put(b"after")
+            assert frames.wait_payload(b"after") and b"forged" not in frames.payloads
+            assert until_delivered(lambda: edge.put(results_key("robot1"), b"answer"), answers1, b"answer")
+            edge.put(results_key("robot1"), b"barrier")
+            assert answers1.wait_payload(b"barrier") and not answers2.payloads
+            pub1.undeclare()
+    finally:
+        proc.terminate()
+        out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    passwords = [line.partition(":")[2] for line in site.zenoh_users.read_text().splitlines()]
+    assert len(passwords) == 4 and not any(pw in out + err for pw in passwords)
+
+
 def test_the_router_command_line_names_the_flag_of_a_bad_setting(tmp_path, capsys):
     ep = tcp_endpoint()
     assert router_main(["--listen", ep, "--acl", str(tmp_path / "missing.json5")]) == 2
