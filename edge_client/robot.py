@@ -2,12 +2,13 @@
 
 Publishes a generated taxiing run (or the PNG/JPEG files of a folder, in name order) on
 ``edgecloud/<robot>/frames`` at a given frame rate, with a frame header (id, capture time) as attachment,
-and listens on ``edgecloud/<robot>/results``. Prints one line per answer and a summary; exits when every
-frame was answered or ``--timeout`` seconds after the last frame.
+and listens on ``edgecloud/<robot>/results``. The first frame waits (up to ``--timeout`` seconds) until an
+edge's subscription has reached the robot: a frame published before would be dropped. Prints one line per
+answer and a summary; exits when every frame was answered or ``--timeout`` seconds after the last frame.
 
     edgecloud-robot --connect tcp/127.0.0.1:7447 --frames 100 --fps 10
-    EDGECLOUD_ZENOH_PASSWORD=... edgecloud-robot --mode client --connect tls/zenoh:7447 \
-        --tls-root-ca certs/ca.pem --user robot1 --robot robot1
+    edgecloud-robot --mode client --connect tls/zenoh:7447 --tls-root-ca certs/ca.pem \
+        --user robot1 --password-file certs/zenoh-robot1.password --robot robot1
 """
 
 from __future__ import annotations
