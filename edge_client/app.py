@@ -33,7 +33,7 @@ from edge_client.schema import EdgeResult, Overrides
 from edge_client.service import EdgeService
 from edge_client.settings import EdgeSettings
 from serving.admin import AdminSurface
-from serving.auth import BearerTokens, bearer_dependency
+from serving.auth import BearerTokens, TokenFile, bearer_dependency
 from serving.body import IMAGE_BODY_OPENAPI, read_image
 from serving.errors import (
     NotFound,
@@ -224,7 +224,8 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
                calibration: Any = None) -> FastAPI:
     metrics = _Metrics()
     state: dict[str, Any] = {"ready": False, "in_flight": 0, "waiting": 0, "rejected": 0, "unauthorized": 0}
-    robots = None if settings.robot_tokens is None else BearerTokens(settings.robot_tokens)
+    # read again when the file changes: robots are added and tokens rotated without a restart
+    robots = None if settings.robot_tokens_file is None else TokenFile(settings.robot_tokens_file)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -387,7 +388,7 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
     return app
 
 
-def _warn_open_surfaces(settings: EdgeSettings, robots: BearerTokens | None) -> None:
+def _warn_open_surfaces(settings: EdgeSettings, robots: TokenFile | None) -> None:
     """Say at start what anyone who reaches the edge may do, and where a token travels in clear."""
     if robots is None:
         log.warning("no robot tokens (EDGECLOUD_EDGE_ROBOT_TOKENS_FILE unset): POST /v1/infer answers anyone who "

@@ -11,9 +11,14 @@ on SHA-256 digests: the digests have one length, and no comparison is skipped, s
 which holder matched shows in the time taken. Tokens are kept as ``SecretStr``; no error message, log line or
 ``repr`` here shows one (an error about a file names the line, never its text).
 
+:class:`TokenFile` serves a file's tokens and reads it again when it changes (checked at most once a
+``check_every_s``, by its size, modification time and inode), so a robot is added or a token rotated
+without a restart: ``make certs CERT_ARGS="--robot robot2"`` rewrites the file in place, a Kubernetes secret
+swaps a symlink. A file that no longer reads keeps the last good tokens, with one warning per change.
+
 Example::
 
-    tokens = BearerTokens(read_token_file("certs/robot_tokens.txt"))
+    tokens = TokenFile("certs/robot-tokens.txt")
     app.post("/v1/infer", dependencies=[Depends(bearer_dependency(tokens, "a robot's token"))])
 """
 
@@ -21,9 +26,13 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import os
+import threading
+import time
 from collections.abc import Awaitable, Callable, Mapping
 from pathlib import Path
+from typing import Protocol
 
 from fastapi import Depends
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -31,7 +40,9 @@ from pydantic import SecretStr
 
 from serving.errors import Unauthorized
 
-__all__ = ["BearerTokens", "TokenFileError", "bearer_dependency", "read_token_file"]
+__all__ = ["BearerTokens", "TokenFile", "TokenFileError", "TokenHolders", "bearer_dependency", "read_token_file"]
+
+log = logging.getLogger("edgecloud.auth")
 
 
 class TokenFileError(ValueError):
@@ -90,7 +101,76 @@ class BearerTokens:
         return found
 
 
-def bearer_dependency(tokens: BearerTokens, description: str, *,
+class TokenHolders(Protocol):
+    """What :func:`bearer_dependency` asks of its tokens."""
+
+    def holder(self, presented: str | None) -> str | None: ...
+
+
+def _signature(path: Path) -> tuple[int, int, int, int] | None:
+    try:
+        st = path.stat()  # follows a symlink: a Kubernetes secret's update swaps one
+    except OSError:
+        return None
+    return st.st_ino, st.st_dev, st.st_size, st.st_mtime_ns
+
+
+class TokenFile:
+    """The tokens of a token file (:func:`read_token_file`), read again when the file changes.
+
+    ``holder`` stats the file at most once every ``check_every_s`` seconds; when its inode, size or
+    modification time changed it reads it again. A file that is gone or does not parse keeps the tokens of
+    the last good read, with a warning (naming the file and the line, never a token) once per change. The
+    first read must succeed (:class:`TokenFileError` otherwise)."""
+
+    def __init__(self, path: str | os.PathLike[str], *, check_every_s: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.path = Path(path)
+        self.check_every_s = check_every_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._sig = _signature(self.path)
+        self._tokens = BearerTokens(read_token_file(self.path))
+        self._checked = clock()
+        #: how many times the file was read again, and failed to be
+        self.reloads = 0
+        self.failed_reloads = 0
+
+    def __len__(self) -> int:
+        return len(self._tokens)
+
+    def __repr__(self) -> str:
+        return f"TokenFile({str(self.path)!r}, {len(self)} holders)"
+
+    def _maybe_reload(self) -> None:
+        now = self._clock()
+        if now - self._checked < self.check_every_s:
+            return
+        with self._lock:
+            if now - self._checked < self.check_every_s:
+                return
+            self._checked = now
+            sig = _signature(self.path)
+            if sig == self._sig:
+                return
+            self._sig = sig
+            try:
+                tokens = BearerTokens(read_token_file(self.path))
+            except (TokenFileError, ValueError) as exc:
+                self.failed_reloads += 1
+                log.warning("%s changed but cannot be used (%s): keeping the %d tokens read before", self.path, exc,
+                            len(self._tokens))
+                return
+            self._tokens = tokens
+            self.reloads += 1
+            log.info("%s read again: %d token holders", self.path, len(tokens))
+
+    def holder(self, presented: str | None) -> str | None:
+        self._maybe_reload()
+        return self._tokens.holder(presented)
+
+
+def bearer_dependency(tokens: TokenHolders, description: str, *,
                       on_refusal: Callable[[], object] | None = None) -> Callable[..., Awaitable[str]]:
     """A FastAPI dependency that answers the holder of the request's bearer token, declared through
     ``HTTPBearer`` so that the OpenAPI schema documents it; a missing or unknown token raises

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 
@@ -78,6 +79,23 @@ async def test_without_a_robot_token_401_with_the_json_body_and_with_one_200(tok
         assert "edgecloud_edge_unauthorized_total 3.0" in (await c.get("/metrics")).text
         schema = (await c.get("/openapi.json")).json()
         assert schema["paths"]["/v1/infer"]["post"]["security"] == [{"HTTPBearer": []}]
+
+
+async def test_a_robot_added_to_the_token_file_is_admitted_without_a_restart(tokens_file):
+    cloud = cloud_app()
+    async with running(cloud), running(edge_app(httpx.ASGITransport(app=cloud),
+                                                robot_tokens_file=tokens_file)) as c:
+        new_token = "robot-token-9a7c55e0d2"
+        r = await c.post("/v1/infer?policy=fast", content=png(), headers=bearer(new_token))
+        assert r.status_code == 401
+        with tokens_file.open("a") as fh:  # appended in place, as make certs CERT_ARGS="--robot robot3" does
+            fh.write(f"robot3:{new_token}\n")
+        deadline = asyncio.get_running_loop().time() + 10
+        while (r := await c.post("/v1/infer?policy=fast", content=png(), headers=bearer(new_token))).status_code == 401:
+            assert asyncio.get_running_loop().time() < deadline, "the new token was never admitted"
+            await asyncio.sleep(0.2)
+        assert r.status_code == 200
+        assert (await c.post("/v1/infer?policy=fast", content=png(), headers=bearer(ROBOT_TOKEN))).status_code == 200
 
 
 async def test_without_robot_tokens_the_edge_stays_open_and_says_so_at_start(caplog):

@@ -63,3 +63,32 @@ def test_every_token_is_compared_whichever_matches(monkeypatch):
         calls.clear()
         tokens.holder(presented)
         assert calls == [(32, 32)] * 5  # SHA-256 digests: one length, whatever the tokens' lengths
+
+
+def test_a_token_file_is_read_again_when_it_changes_and_a_bad_change_keeps_the_last_good_tokens(tmp_path, caplog):
+    f = tmp_path / "robots.txt"
+    f.write_text("robot1:tok-secret-1\n")
+    now = [0.0]
+    tokens = auth.TokenFile(f, check_every_s=1.0, clock=lambda: now[0])
+    assert tokens.holder("tok-secret-1") == "robot1" and tokens.holder("tok-secret-2") is None
+    f.write_text("robot1:tok-secret-1\nrobot2:tok-secret-2\n")  # rewritten in place, as make certs does
+    assert tokens.holder("tok-secret-2") is None  # not looked at again within check_every_s
+    now[0] = 1.5
+    assert tokens.holder("tok-secret-2") == "robot2" and tokens.reloads == 1 and len(tokens) == 2
+    f.write_text("robot1 tok-secret-1\n")  # broken: the last good tokens stay
+    now[0] = 3.0
+    with caplog.at_level("WARNING", logger="edgecloud.auth"):
+        assert tokens.holder("tok-secret-2") == "robot2"
+        now[0] = 4.5
+        assert tokens.holder("tok-secret-1") == "robot1"  # unchanged since: no second warning
+    assert tokens.failed_reloads == 1 and "line 1: not 'id:token'" in caplog.text and "secret" not in caplog.text
+    f.unlink()
+    now[0] = 6.0
+    assert tokens.holder("tok-secret-1") == "robot1" and tokens.failed_reloads == 2
+    (tmp_path / "rotated.txt").write_text("robot1:tok-secret-3\n")
+    f.symlink_to(tmp_path / "rotated.txt")  # a Kubernetes secret's update: the path now points elsewhere
+    now[0] = 7.5
+    assert tokens.holder("tok-secret-3") == "robot1" and tokens.holder("tok-secret-1") is None
+    assert "secret" not in repr(tokens)
+    with pytest.raises(TokenFileError):
+        auth.TokenFile(tmp_path / "missing.txt")
