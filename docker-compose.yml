@@ -54,12 +54,13 @@ services:
   zenoh:
     image: ${EDGECLOUD_ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
     <<: *group
-    # the site's access control as zenohd's configuration file; TLS and the users' passwords by --cfg
-    command: ["-c", "/run/secrets/zenoh_acl", "--listen", "tls/0.0.0.0:7447", "--no-multicast-scouting",
+    # the site's access control as zenohd's configuration file (zenoh reads one by its extension); TLS and
+    # the users' passwords by --cfg
+    command: ["-c", "/run/secrets/zenoh_acl.json5", "--listen", "tls/0.0.0.0:7447", "--no-multicast-scouting",
               "--cfg", 'transport/link/tls/listen_certificate:"/run/secrets/router_cert"',
               "--cfg", 'transport/link/tls/listen_private_key:"/run/secrets/router_key"',
               "--cfg", 'transport/auth/usrpwd/dictionary_file:"/run/secrets/zenoh_users"']
-    secrets: [router_cert, router_key, zenoh_users, zenoh_acl]
+    secrets: [router_cert, router_key, zenoh_users, {source: zenoh_acl, target: zenoh_acl.json5}]
     ports: ["7447:7447"]
     restart: unless-stopped
 

@@ -109,13 +109,18 @@ def test_every_secret_is_a_file_of_make_certs_and_services_get_only_their_own(si
         assert path.is_file(), f"make certs does not make {path.name}"
     assert "ca.key" not in {p.name for p in secrets.values()}  # the CA's key never leaves the host
     services = COMPOSE["services"]
+
+    def mounted(svc: dict) -> dict[str, str]:  # the path under /run/secrets -> the secret
+        return {s: s for s in svc.get("secrets", []) if isinstance(s, str)} | {
+            s["target"]: s["source"] for s in svc.get("secrets", []) if isinstance(s, dict)}
+
     for name, svc in services.items():
-        used = set(re.findall(r"/run/secrets/(\w+)", json.dumps(svc)))
-        assert used <= set(svc.get("secrets", [])), (name, used)  # every path it names is mounted
-        assert set(svc.get("secrets", [])) <= used, (name, svc.get("secrets"))  # and nothing else
+        used = set(re.findall(r"/run/secrets/([\w.]+)", json.dumps(svc)))
+        assert used <= set(mounted(svc)), (name, used)  # every path it names is mounted
+        assert set(mounted(svc)) <= used, (name, svc.get("secrets"))  # and nothing else
         if svc.get("secrets"):
             assert svc["group_add"] == [COMPOSE["services"]["cloud"]["group_add"][0]]
-    keys = {n: {s for s in svc.get("secrets", []) if s.endswith("_key")} for n, svc in services.items()}
+    keys = {n: {s for s in mounted(svc).values() if s.endswith("_key")} for n, svc in services.items()}
     assert keys["cloud"] == {"cloud_key"} and keys["edge"] == {"edge_key"} and keys["zenoh"] == {"router_key"}
     assert not keys["robot"] and not keys["loadtest"]
     assert re.fullmatch(r"\$\{EDGECLOUD_GID:\?.+\}", services["edge"]["group_add"][0])
@@ -177,7 +182,7 @@ def test_the_router_image_takes_the_compose_command_of_the_official_one():
     assert dict(args.cfg) == {"transport/link/tls/listen_certificate": '"/run/secrets/router_cert"',
                               "transport/link/tls/listen_private_key": '"/run/secrets/router_key"',
                               "transport/auth/usrpwd/dictionary_file": '"/run/secrets/zenoh_users"'}
-    assert str(args.config) == "/run/secrets/zenoh_acl"  # the site's access control, a zenohd config file
+    assert str(args.config) == "/run/secrets/zenoh_acl.json5"  # the site's access control, a zenohd config file
     assert COMPOSE["services"]["zenoh"]["image"].startswith("${EDGECLOUD_ZENOH_IMAGE:-eclipse/zenoh:")
 
 
