@@ -90,6 +90,14 @@ def test_the_kustomization_lists_every_file_and_generates_every_secret_they_use(
                 name = src["configMapRef"]["name"]
                 assert name in {m["metadata"]["name"] for m in _objects("ConfigMap")}
     assert keys == {"cloud-token", "admin-token"}  # the keys the header's command writes
+    # the other secrets are files of make certs in deploy/k8s/certs (git-ignored), mounted as volumes
+    assert (ROOT / ".gitignore").read_text().count("deploy/k8s/certs/") == 1
+    for g in KUSTOMIZATION["secretGenerator"][1:]:
+        assert all(f.startswith("certs/") for f in g["files"]) and "certs/ca.key" not in g["files"], g
+    for _, template in _pod_templates():
+        for v in template["spec"].get("volumes", []):
+            if "secret" in v:
+                assert v["secret"]["secretName"] in generated
     assert "cloud-token=" in (K8S / "kustomization.yaml").read_text()
     assert "admin-token=" in (K8S / "kustomization.yaml").read_text()
     images = {i["name"] for i in KUSTOMIZATION["images"]}
@@ -112,14 +120,70 @@ def test_services_select_the_pods_they_name_and_volumes_are_claimed():
                 assert v["persistentVolumeClaim"]["claimName"] in claims
 
 
-def test_the_edge_settings_are_settings_fields_and_parse(monkeypatch):
+@pytest.fixture(scope="module")
+def site_certs(tmp_path_factory):
+    """make certs as the kustomization's header runs it, and every secret volume's files: mount path -> file."""
+    import re
+    import shlex
+
+    from serving.certs import main as certs_main
+
+    header = (K8S / "kustomization.yaml").read_text()
+    args = shlex.split(re.search(r'CERT_ARGS="([^"]+)"', header.replace("\\\n#", ""))[1])
+    folder = tmp_path_factory.mktemp("certs")
+    assert certs_main(["--out", str(folder), "--group-readable", *args]) == 0
+    files = {g["name"]: {Path(f).name: folder / Path(f).name for f in g["files"]}
+             for g in KUSTOMIZATION["secretGenerator"][1:]}
+    mounts = {}
+    for _, template in _pod_templates():
+        spec = template["spec"]
+        secret_of = {v["name"]: v["secret"]["secretName"] for v in spec.get("volumes", []) if "secret" in v}
+        for c in spec["containers"]:
+            for m in c.get("volumeMounts", []):
+                if m["name"] in secret_of:
+                    for key, path in files[secret_of[m["name"]]].items():
+                        assert path.is_file(), f"make certs does not make {key}"
+                        mounts[f"{m['mountPath']}/{key}"] = path
+    return folder, mounts
+
+
+def test_the_router_runs_tls_with_the_sites_users_and_access_control(site_certs):
+    from serving.router import build_parser
+    from serving.zenoh_util import load_acl
+
+    folder, mounts = site_certs
+    (router,) = [d for d in _objects("Deployment") if d["metadata"]["name"].startswith("zenoh-router")]
+    (c,) = router["spec"]["template"]["spec"]["containers"]
+    args = build_parser().parse_args(c["args"])
+    assert args.listen == ["tls/0.0.0.0:7447"] and args.multicast is False
+    paths = {k: v.strip('"') for k, v in args.cfg}
+    assert set(paths) == {"transport/link/tls/listen_certificate", "transport/link/tls/listen_private_key",
+                          "transport/auth/usrpwd/dictionary_file"}
+    for path in (*paths.values(), str(args.config)):
+        assert path in mounts, f"{path} is not a file of a mounted secret"
+    assert load_acl(mounts[str(args.config)])["default_permission"] == "deny"
+    # the certificate names the service the edge connects to (make certs' --san in the header)
+    import subprocess
+
+    sans = subprocess.run(["openssl", "x509", "-in", str(mounts[paths["transport/link/tls/listen_certificate"]]),
+                           "-noout", "-ext", "subjectAltName"], capture_output=True, text=True, check=True).stdout
+    (svc,) = [s for s in _objects("Service") if s["metadata"]["name"].startswith("zenoh-router")]
+    assert f"DNS:{svc['metadata']['name']}" in sans and svc["spec"]["type"] == "LoadBalancer"
+
+
+def test_the_edge_settings_are_settings_fields_and_parse(monkeypatch, site_certs):
+    _, mounts = site_certs
     (cm,) = _objects("ConfigMap")
     for key, value in cm["data"].items():
         assert key.startswith("EDGECLOUD_EDGE_") and key[15:].lower() in EdgeSettings.model_fields, key
-        monkeypatch.setenv(key, value)
+        monkeypatch.setenv(key, str(mounts.get(value, value)))  # a secret's file: make certs' own
     monkeypatch.setenv("EDGECLOUD_EDGE_CLOUD_TOKEN", "t")
     s = EdgeSettings()
-    assert s.zenoh_connect == ["tcp/zenoh-router-site-a:7447"] and s.online_learning
+    assert s.zenoh_connect == ["tls/zenoh-router-site-a:7447"] and s.online_learning
+    z = s.zenoh  # TLS to the router, as the site's user edge with its own password
+    assert z.tls_root_ca is not None and z.tls_root_ca.name == "ca.pem" and z.user == "edge"
+    assert z.password is not None and z.password.get_secret_value() in (
+        mounts["/etc/edgecloud/zenoh/zenoh-edge.password"].read_text())
     # the edge calls the service KubeRay makes for the RayService, on Serve's port
     port = yaml.safe_load(_rayservice()["spec"]["serveConfigV2"])["http_options"]["port"]
     assert s.cloud_url == f"http://{_rayservice()['metadata']['name']}-serve-svc:{port}"

@@ -1,6 +1,7 @@
 # The edge of one site (copy the four objects per site, or make a kustomize overlay of each): the int8 fast
 # tier and the selector, on a node of the site (beside its cameras), its learned selector table on a
-# volume of its own. It calls the cloud's Ray Serve service and serves robots over HTTP and Zenoh.
+# volume of its own. It calls the cloud's Ray Serve service and serves robots over HTTP and Zenoh (TLS to the
+# site's router, as the site's user edge).
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -18,7 +19,10 @@ data:
   EDGECLOUD_EDGE_STATE_DIR: /var/lib/edgecloud
   EDGECLOUD_EDGE_ZENOH_ENABLED: "true"
   EDGECLOUD_EDGE_ZENOH_MODE: client
-  EDGECLOUD_EDGE_ZENOH_CONNECT: '["tcp/zenoh-router-site-a:7447"]'
+  EDGECLOUD_EDGE_ZENOH_CONNECT: '["tls/zenoh-router-site-a:7447"]'
+  EDGECLOUD_EDGE_ZENOH_TLS_ROOT_CA: /etc/edgecloud/zenoh/ca.pem
+  EDGECLOUD_EDGE_ZENOH_USER: edge
+  EDGECLOUD_EDGE_ZENOH_PASSWORD_FILE: /etc/edgecloud/zenoh/zenoh-edge.password
   EDGECLOUD_EDGE_LOG_LEVEL: info
 ---
 apiVersion: v1
@@ -89,7 +93,10 @@ spec:
           volumeMounts:
             - {name: state, mountPath: /var/lib/edgecloud}
             - {name: tmp, mountPath: /tmp}
+            - {name: zenoh, mountPath: /etc/edgecloud/zenoh, readOnly: true}
       volumes:
+        - name: zenoh  # the site's CA and the edge's Zenoh password (make certs)
+          secret: {secretName: edge-site-a-zenoh, defaultMode: 0440}
         - name: state
           persistentVolumeClaim: {claimName: edge-site-a-state}
         - name: tmp
