@@ -298,7 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     compose("up", "-d", "--no-build")
                     took = compose.wait_healthy("cloud", "edge")
                 print(f"edge https://127.0.0.1:8000 and cloud https://127.0.0.1:8001 healthy after {took:.0f} s "
-                      f"(CA {certs}/ca.pem, robot tokens {certs}/robot-tokens.txt); healthchecks are not scheduled "
+                      f"(CA {certs}/ca.pem, robot tokens {certs}/robot-tokens.txt; Zenoh on tls/localhost:7447 "
+                      f"for the users of {certs}/zenoh-users.txt); healthchecks are not scheduled "
                       "without systemd: run `podman healthcheck run` yourself, or watch /readyz")
     except (RuntimeError, TimeoutError, subprocess.SubprocessError) as exc:
         print(f"containers: error: {exc}", file=sys.stderr)
