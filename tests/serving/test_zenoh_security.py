@@ -370,6 +370,14 @@ def test_the_router_command_line_names_the_flag_of_a_bad_setting(tmp_path, capsy
                       'permission: "allow", key_exprs: ["a"]}]}}')
     assert router_main(["--listen", ep, "--acl", str(broken)]) == 2
     assert "--acl: " in (err := capsys.readouterr().err) and "publish" in err
+    assert router_main(["--listen", ep, "-c", str(tmp_path / "none.json5")]) == 2
+    assert f"--config: no file at {tmp_path / 'none.json5'}" in capsys.readouterr().err
+    plain = tmp_path / "zenoh_acl"  # a secret mounted without its extension
+    plain.write_text(broken.read_text())
+    assert router_main(["--listen", ep, "-c", str(plain)]) == 2
+    assert "--config: " in (err := capsys.readouterr().err) and "extension" in err
+    assert router_main(["--listen", ep, "-c", str(broken)]) == 2  # zenoh's schema check names the rule's fault
+    assert "--config: " in (err := capsys.readouterr().err) and "publish" in err
 
 
 def test_the_robot_reads_its_password_from_a_file_or_the_environment(tmp_path, capsys, monkeypatch):
