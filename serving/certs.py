@@ -280,14 +280,9 @@ def make_zenoh_users(site: SiteCerts, robots: Sequence[str], *, group_readable: 
     from serving.zenoh_acl import site_acl, write_acl
 
     _check_robots(robots)
+    new = _give_secrets(site.zenoh_users, [*SERVICE_USERS, *robots], 24, group_readable=group_readable)
     pairs = _read_pairs(site.zenoh_users)
-    have = dict(pairs)
-    new = [u for u in dict.fromkeys([*SERVICE_USERS, *robots]) if u not in have]
-    pairs += [(u, secrets.token_urlsafe(24)) for u in new]
     mode = 0o640 if group_readable else 0o600
-    if new:
-        _write_private(site.zenoh_users, "".join(f"{u}:{pw}\n" for u, pw in pairs).encode())
-    os.chmod(site.zenoh_users, mode)
     for user, pw in pairs:
         path = site.zenoh_password(user)
         if not path.is_file() or path.read_text(encoding="utf-8").strip() != pw:
@@ -309,11 +304,17 @@ def make_robot_tokens(path: str | os.PathLike[str], robots: Sequence[str], *,
         _check_name("robot", name)
         if ":" in name:
             raise ValueError(f"robot name {name!r} must not hold a colon (the file's lines are id:token)")
+    return _give_secrets(path, robots, 32, group_readable=group_readable)
+
+
+def _give_secrets(path: Path, names: Sequence[str], nbytes: int, *, group_readable: bool) -> list[str]:
+    """Append a ``name:secret`` line (``nbytes`` random url-safe bytes) to the file ``path`` for every name of
+    ``names`` without one; set its mode (0600, 0640 with ``group_readable``). Returns the names that got one."""
     lines = path.read_text(encoding="utf-8").splitlines() if path.is_file() else []
-    have = {line.partition(":")[0].strip() for line in lines if line.strip() and not line.lstrip().startswith("#")}
-    new = [name for name in dict.fromkeys(robots) if name not in have]
-    if new:  # the lines already there are kept as they are (serving.auth checks the file where it is read)
-        lines += [f"{name}:{secrets.token_urlsafe(32)}" for name in new]
+    have = {name for name, _ in _read_pairs(path)}
+    new = [name for name in dict.fromkeys(names) if name not in have]
+    if new:  # the lines already there are kept as they are (their readers check the file where it is read)
+        lines += [f"{name}:{secrets.token_urlsafe(nbytes)}" for name in new]
         _write_private(path, ("\n".join(lines) + "\n").encode())
     os.chmod(path, 0o640 if group_readable else 0o600)
     return new
