@@ -37,6 +37,9 @@ class EdgeSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="EDGECLOUD_EDGE_", extra="forbid")
 
     port: int = Field(8000, ge=1, le=65535)
+    threads: int = Field(1, ge=1, le=64, description="torch intra-op threads of the fast tier: one, because the "
+                         "edge's parallelism is across frames (decoding threads beside the forward pass); a "
+                         "second intra-op thread only competes with them for the cores")
     cloud_url: str = "http://127.0.0.1:8001"
     cloud_token: SecretStr = Field(..., description="the cloud's bearer token; never logged")
     cloud_ca: FilePath | None = Field(None, description="CA bundle (PEM) that the cloud's HTTPS certificate must be "
@@ -102,7 +105,8 @@ class EdgeSettings(ServiceSettings):
     max_in_flight: int = Field(32, ge=1, description="HTTP requests admitted at once; more wait for a slot, unread")
     admission_wait_s: float = Field(1.0, ge=0, le=60, description="how long a request past max_in_flight waits for "
                                     "a slot, its body unread, before its 503 (0: refused at once)")
-    max_waiting: int = Field(256, ge=0, description="requests waiting for a slot at once; more get a 503 at once")
+    max_waiting: int = Field(1024, ge=0, description="requests waiting for a slot at once; more get a 503 at "
+                             "once (each holds its socket and a little over 64 kB of its body)")
 
     _robot_tokens: dict[str, SecretStr] | None = PrivateAttr(None)
 

@@ -138,6 +138,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--side-by-side", action="store_true",
                    help="with --client hey: also the configuration before micro-batching and uvicorn[standard] "
                         "(loadtest.throughput.BEFORE), in the same run")
+    t.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE[,KEY=VALUE]",
+                   help="with --client hey: one more configuration, the current one with these settings "
+                        "(EDGECLOUD_EDGE_* or EDGECLOUD_CLOUD_*); repeatable")
+    t.add_argument("--rounds", type=_positive(int), default=1,
+                   help="with --client hey: sweeps over --connections, the configurations taking turns; each "
+                        "step's median is reported")
     t.add_argument("--soak-requests", type=int, default=0,
                    help="with --client hey: after the steps, this many requests at the most connections, and the "
                         "edge's RSS before and after")
@@ -622,7 +628,7 @@ def cmd_throughput(args: argparse.Namespace) -> int:
 
 def _throughput_hey(args: argparse.Namespace, frames: Any) -> int:
     from loadtest.foreign import HeyMissing, hey_available
-    from loadtest.throughput import BEFORE, capacity_benchmark, format_capacity
+    from loadtest.throughput import BEFORE, capacity_benchmark, format_capacity, parse_variant
     from scenarios.report import write_json
 
     if not hey_available():
@@ -632,10 +638,15 @@ def _throughput_hey(args: argparse.Namespace, frames: Any) -> int:
     if args.soak_requests < 0:
         raise ValueError("--soak-requests must be >= 0")
     policies = [_policy_params(p.strip(), DEFAULT_LAM) for p in args.policies.split(",") if p.strip()]
-    configs = {"before": BEFORE, "now": {}} if args.side_by_side else {"now": {}}
+    configs: dict[str, dict[str, str]] = {"before": BEFORE, "now": {}} if args.side_by_side else {"now": {}}
+    for text in args.variant:
+        name, env = parse_variant(text)
+        if name in configs:
+            raise ValueError(f"--variant {text!r}: the name {name!r} is taken")
+        configs[name] = env
     res = capacity_benchmark(frames, configs=configs, policies=policies, concurrencies=args.connections,
                              requests=args.requests, logs=args.out / "logs", soak_requests=args.soak_requests,
-                             threads=args.threads)
+                             threads=args.threads, rounds=args.rounds)
     write_json(res, args.out / "capacity.json")
     print(format_capacity(res))
     print(f"\nwrote {args.out}/capacity.json")

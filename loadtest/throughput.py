@@ -21,8 +21,8 @@ from loadtest.generator import Load, Record, run_load
 from loadtest.report import na
 from loadtest.stream import Frame
 
-__all__ = ["BEFORE", "capacity_benchmark", "format_capacity", "format_throughput", "measure_throughput",
-           "raw_model_rates", "raw_pipeline_rates", "rss_mb"]
+__all__ = ["BEFORE", "KNEE", "capacity_benchmark", "capacity_summary", "format_capacity", "format_throughput",
+           "measure_throughput", "parse_variant", "raw_model_rates", "raw_pipeline_rates", "rss_mb"]
 
 
 def _step(records: Sequence[Record]) -> dict[str, Any]:
@@ -95,12 +95,33 @@ def format_throughput(res: Mapping[str, Any]) -> str:
 
 
 #: The edge as it was configured before micro-batching and uvicorn's standard stack: the pure-Python
-#: asyncio loop and h11, one frame per forward pass, one decoding thread, and a request past
-#: ``MAX_IN_FLIGHT`` refused at once rather than held for a slot. (The admission gate in front of FastAPI and
-#: the congestion-aware c_slow are code, not settings: both configurations have them.)
-BEFORE = {"EDGECLOUD_EDGE_HTTP_STACK": "asyncio", "EDGECLOUD_EDGE_BATCH_MAX_SIZE": "1",
-          "EDGECLOUD_EDGE_DECODE_WORKERS": "1", "EDGECLOUD_CLOUD_HTTP_STACK": "asyncio",
-          "EDGECLOUD_EDGE_ADMISSION_WAIT_S": "0"}
+#: asyncio loop and h11, one frame per forward pass on two torch threads, one decoding thread, and a request
+#: past ``MAX_IN_FLIGHT`` refused at once rather than held for a slot. (The admission gate in front of FastAPI
+#: and the congestion-aware c_slow are code, not settings: both configurations have them.)
+BEFORE = {"EDGECLOUD_EDGE_HTTP_STACK": "asyncio", "EDGECLOUD_EDGE_THREADS": "2",
+          "EDGECLOUD_EDGE_BATCH_MAX_SIZE": "1", "EDGECLOUD_EDGE_DECODE_WORKERS": "1",
+          "EDGECLOUD_CLOUD_HTTP_STACK": "asyncio", "EDGECLOUD_EDGE_ADMISSION_WAIT_S": "0"}
+
+
+def parse_variant(text: str) -> tuple[str, dict[str, str]]:
+    """``NAME:KEY=VALUE[,KEY=VALUE...]`` (``--variant``): a configuration of the services' settings.
+
+    Example::
+
+        >>> parse_variant("threads2:EDGECLOUD_EDGE_THREADS=2")
+        ('threads2', {'EDGECLOUD_EDGE_THREADS': '2'})
+    """
+    name, sep, rest = text.partition(":")
+    if not sep or not name.strip() or not rest.strip():
+        raise ValueError(f"--variant {text!r}: expected NAME:KEY=VALUE[,KEY=VALUE...]")
+    env = {}
+    for item in rest.split(","):
+        key, eq, value = item.strip().partition("=")
+        if not eq or not key.startswith(("EDGECLOUD_EDGE_", "EDGECLOUD_CLOUD_")):
+            raise ValueError(f"--variant {text!r}: {item.strip()!r} is not EDGECLOUD_EDGE_*=VALUE or "
+                             "EDGECLOUD_CLOUD_*=VALUE")
+        env[key] = value
+    return name.strip(), env
 
 
 def rss_mb(pid: int) -> float | None:
@@ -134,53 +155,97 @@ def raw_pipeline_rates(frames: Sequence[Frame], *, batch_sizes: Sequence[int] = 
 
 def capacity_benchmark(frames: Sequence[Frame], *, configs: Mapping[str, Mapping[str, str]],
                        policies: Sequence[Mapping[str, str]], concurrencies: Sequence[int], requests: int,
-                       logs: Any, soak_requests: int = 0, threads: int = 2) -> dict[str, Any]:
+                       logs: Any, soak_requests: int = 0, threads: int = 2, rounds: int = 1) -> dict[str, Any]:
     """Every configuration (a local cloud and edge started with its environment) under ``hey`` at each
-    concurrency and policy; then the raw pipeline at the edge's batch sizes on the same machine."""
+    concurrency and policy; then the raw pipeline at the edge's batch sizes on the same machine.
+
+    All the configurations' deployments run at once (idle but for the one under load), and the sweep is
+    repeated ``rounds`` times, the configurations taking turns within each round: a machine whose speed
+    drifts (a shared host) then shifts every configuration alike, and the report takes each step's median
+    over the rounds. The soaks come last, one configuration after the other."""
+    import contextlib
     from pathlib import Path
 
     from loadtest.foreign import hey_step
     from serving.local import local_deployment
 
+    if rounds < 1:
+        raise ValueError("rounds must be >= 1")
     Path(logs).mkdir(parents=True, exist_ok=True)
     body = Path(logs) / "frame.png"  # the body every request sends, kept with the run's logs
     body.write_bytes(frames[0].data)
-    results: dict[str, Any] = {"frame_bytes": len(frames[0].data), "requests_per_step": requests, "configs": {}}
-    for name, env in configs.items():
-        edge_env = {k: v for k, v in env.items() if k.startswith("EDGECLOUD_EDGE_")}
-        cloud_env = {k: v for k, v in env.items() if k.startswith("EDGECLOUD_CLOUD_")}
-        with local_deployment(logs=Path(logs) / name, edge_env=edge_env, cloud_env=cloud_env) as dep:
-            url = f"{dep.edge_url}/v1/infer"
+    results: dict[str, Any] = {"frame_bytes": len(frames[0].data), "requests_per_step": requests, "rounds": rounds,
+                               "configs": {name: {"env": dict(env), "steps": [], "soak": None}
+                                           for name, env in configs.items()}}
+    with contextlib.ExitStack() as stack:
+        deps = {}
+        for name, env in configs.items():
+            edge_env = {k: v for k, v in env.items() if k.startswith("EDGECLOUD_EDGE_")}
+            cloud_env = {k: v for k, v in env.items() if k.startswith("EDGECLOUD_CLOUD_")}
+            deps[name] = stack.enter_context(local_deployment(logs=Path(logs) / name, edge_env=edge_env,
+                                                              cloud_env=cloud_env))
+        urls = {name: f"{dep.edge_url}/v1/infer" for name, dep in deps.items()}
+        for url in urls.values():
             hey_step(url, body, content_type="image/png", requests=100, concurrency=4, params={"policy": "fast"})
-            rows = []
-            for params in policies:
-                for c in concurrencies:
-                    row = hey_step(url, body, content_type="image/png", requests=requests, concurrency=c,
-                                   params=params)
-                    rows.append({"policy": dict(params), **row, "edge_rss_mb": rss_mb(dep.edge.pid)})
-            soak = None
-            if soak_requests:
+        for r in range(rounds):
+            for name, dep in deps.items():
+                for params in policies:
+                    for c in concurrencies:
+                        row = hey_step(urls[name], body, content_type="image/png", requests=requests,
+                                       concurrency=c, params=params)
+                        results["configs"][name]["steps"].append(
+                            {"round": r, "policy": dict(params), **row, "edge_rss_mb": rss_mb(dep.edge.pid)})
+        if soak_requests:
+            for name, dep in deps.items():
                 before = rss_mb(dep.edge.pid)
-                s = hey_step(url, body, content_type="image/png", requests=soak_requests,
+                s = hey_step(urls[name], body, content_type="image/png", requests=soak_requests,
                              concurrency=max(concurrencies), params=policies[0])
-                soak = {"requests": soak_requests, "concurrency": max(concurrencies), "policy": dict(policies[0]),
-                        "rss_mb_before": before, "rss_mb_after": rss_mb(dep.edge.pid),
-                        **{k: s[k] for k in ("answered", "refused", "failed", "seconds", "goodput_rps",
-                                             "latency_ms_p50", "latency_ms_p99")}}
-        results["configs"][name] = {"env": dict(env), "steps": rows, "soak": soak}
+                results["configs"][name]["soak"] = {
+                    "requests": soak_requests, "concurrency": max(concurrencies), "policy": dict(policies[0]),
+                    "rss_mb_before": before, "rss_mb_after": rss_mb(dep.edge.pid),
+                    **{k: s[k] for k in ("answered", "refused", "failed", "seconds", "goodput_rps",
+                                         "latency_ms_p50", "latency_ms_p99")}}
     results["raw_pipeline_per_s"] = raw_pipeline_rates(frames, threads=threads)
     return results
 
 
+#: A closed-loop step "reaches capacity" when its goodput is within this share of the best step's.
+KNEE = 0.95
+
+
+def capacity_summary(steps: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per policy: the median goodput of each concurrency over the rounds, the capacity (the best median),
+    the knee (the fewest connections whose median is within :data:`KNEE` of it), and the goodput at 8 times
+    the knee's connections over the capacity (``None`` when the sweep does not reach that many)."""
+    out: dict[str, dict[str, Any]] = {}
+    for pol in sorted({r["policy"].get("policy", "") for r in steps}):
+        by_c: dict[int, list[float]] = {}
+        for r in steps:
+            if r["policy"].get("policy", "") == pol:
+                by_c.setdefault(int(r["concurrency"]), []).append(float(r["goodput_rps"]))
+        med = {c: float(np.median(v)) for c, v in sorted(by_c.items())}
+        cap_c = max(med, key=lambda c: med[c])
+        cap = med[cap_c]
+        knee = min(c for c, g in med.items() if g >= KNEE * cap)
+        over = med.get(8 * knee)
+        top = max(med)
+        out[pol] = {"median_goodput": med, "spread": {c: (min(v), max(v)) for c, v in sorted(by_c.items())},
+                    "capacity": cap, "capacity_at": cap_c, "knee": knee,
+                    "at_8x": None if over is None else over / max(cap, 1e-9),
+                    "top": top, "at_top": med[top] / max(cap, 1e-9)}
+    return out
+
+
 def format_capacity(res: Mapping[str, Any]) -> str:
+    rounds = int(res.get("rounds", 1))
     lines = [f"hey (pinned to one CPU), {res['requests_per_step']} POSTs of a {res['frame_bytes'] / 1e3:.0f} kB "
-             "PNG per step",
-             f"{'config':<8} {'policy':<9} {'conns':>5} {'goodput/s':>9} {'answered':>8} {'503':>6} {'other':>5} "
-             f"{'failed':>6} {'p50 ms':>7} {'p99 ms':>7} {'503 p50 ms':>10} {'RSS MB':>7}"]
+             f"PNG per step, {rounds} round(s) with the configurations taking turns",
+             f"{'config':<8} {'policy':<9} {'conns':>5} {'round':>5} {'goodput/s':>9} {'answered':>8} {'503':>6} "
+             f"{'other':>5} {'failed':>6} {'p50 ms':>7} {'p99 ms':>7} {'503 p50 ms':>10} {'RSS MB':>7}"]
     for name, c in res["configs"].items():
-        for r in c["steps"]:
+        for r in sorted(c["steps"], key=lambda r: (r["policy"].get("policy", ""), r["concurrency"], r.get("round", 0))):
             other = sum(r["other_status"].values())
-            lines.append(f"{name:<8} {r['policy'].get('policy', ''):<9} {r['concurrency']:>5} "
+            lines.append(f"{name:<8} {r['policy'].get('policy', ''):<9} {r['concurrency']:>5} {r.get('round', 0):>5} "
                          f"{r['goodput_rps']:>9.1f} {r['answered']:>8} {r['refused']:>6} {other:>5} {r['failed']:>6} "
                          f"{na(r['latency_ms_p50'], '.1f'):>7} {na(r['latency_ms_p99'], '.1f'):>7} "
                          f"{na(r['refusal_ms_p50'], '.1f'):>10} {na(r['edge_rss_mb'], '.0f'):>7}")
@@ -192,28 +257,30 @@ def format_capacity(res: Mapping[str, Any]) -> str:
                          f"{na(s.get('goodput_rps'), '.1f')}/s over {na(s.get('seconds'), '.0f')} s, p50 / p99 "
                          f"{na(s.get('latency_ms_p50'), '.0f')} / {na(s.get('latency_ms_p99'), '.0f')} ms")
     raw = res["raw_pipeline_per_s"]
+    b = max(raw, key=int)
     lines.append("raw pipeline in one process (decode + preprocess + int8): "
-                 + ", ".join(f"batch {b}: {v:.0f} frames/s" for b, v in raw.items()))
+                 + ", ".join(f"batch {k}: {v:.0f} frames/s" for k, v in raw.items()))
+    summaries = {name: capacity_summary(c["steps"]) for name, c in res["configs"].items()}
     for name, c in res["configs"].items():
-        for pol in sorted({r["policy"].get("policy", "") for r in c["steps"]}):
-            steps = [r for r in c["steps"] if r["policy"].get("policy", "") == pol]
-            cap = max(steps, key=lambda r: r["goodput_rps"])
-            top = max(steps, key=lambda r: r["concurrency"])
-            b = max(raw, key=int)
-            lines.append(f"{name} {pol}: capacity {cap['goodput_rps']:.1f}/s (at {cap['concurrency']} connections); "
-                         f"at {top['concurrency']} connections {top['goodput_rps']:.1f}/s = "
-                         f"{100 * top['goodput_rps'] / max(cap['goodput_rps'], 1e-9):.0f}% of it; vs the raw "
-                         f"pipeline at batch {b}: {100 * cap['goodput_rps'] / raw[b]:.0f}%")
+        for pol, sm in summaries[name].items():
+            med = ", ".join(f"{k}: {v:.0f}" for k, v in sm["median_goodput"].items())
+            eight = ("not measured" if sm["at_8x"] is None
+                     else f"{sm['median_goodput'][8 * sm['knee']]:.1f}/s = {100 * sm['at_8x']:.0f}% of capacity")
+            lines.append(f"{name} {pol}: median goodput by connections {{{med}}}")
+            lines.append(f"{name} {pol}: capacity {sm['capacity']:.1f}/s (at {sm['capacity_at']} connections; "
+                         f"reached, within {100 * KNEE:.0f}%, at {sm['knee']}); at 8x ({8 * sm['knee']} connections) "
+                         f"{eight}; at {sm['top']} connections {100 * sm['at_top']:.0f}%; vs the raw pipeline at "
+                         f"batch {b}: {100 * sm['capacity'] / raw[b]:.0f}%")
             soak = c.get("soak")
             if soak and soak.get("goodput_rps") and soak["policy"].get("policy", "") == pol:
                 lines.append(f"{name} {pol}: soak at {soak['concurrency']} connections {soak['goodput_rps']:.1f}/s = "
-                             f"{100 * soak['goodput_rps'] / max(cap['goodput_rps'], 1e-9):.0f}% of capacity")
+                             f"{100 * soak['goodput_rps'] / max(sm['capacity'], 1e-9):.0f}% of capacity")
     names = list(res["configs"])
-    if len(names) == 2:
-        old_c, new_c = (res["configs"][k]["steps"] for k in names)
-        for pol in sorted({r["policy"].get("policy", "") for r in new_c}):
-            a = max((r["goodput_rps"] for r in old_c if r["policy"].get("policy", "") == pol), default=0.0)
-            n = max((r["goodput_rps"] for r in new_c if r["policy"].get("policy", "") == pol), default=0.0)
-            if a > 0:
-                lines.append(f"{pol}: capacity {names[1]} / {names[0]} = {n / a:.2f}")
+    old = summaries[names[0]]
+    for other in names[1:]:  # every configuration against the first
+        new = summaries[other]
+        for pol in sorted(set(old) & set(new)):
+            if old[pol]["capacity"] > 0:
+                lines.append(f"{pol}: capacity {other} / {names[0]} = "
+                             f"{new[pol]['capacity'] / old[pol]['capacity']:.2f}")
     return "\n".join(lines)

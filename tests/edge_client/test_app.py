@@ -254,7 +254,7 @@ async def test_past_max_in_flight_requests_get_a_503_with_retry_after_and_nothin
             assert app.state.state["in_flight"] == 0
             tel = (await c.get("/v1/telemetry")).json()["http"]
             assert tel == {"in_flight": 0, "waiting": 0, "rejected": 1, "unauthorized": 0, "max_in_flight": 2,
-                           "max_waiting": 256, "admission_wait_s": 0}
+                           "max_waiting": 1024, "admission_wait_s": 0}
             assert "edgecloud_edge_rejected_total 1.0" in (await c.get("/metrics")).text
             assert (await c.post("/v1/infer?policy=fast", content=png(), headers=PNG)).status_code == 200
 

@@ -54,22 +54,46 @@ def test_hey_step_counts_what_a_server_answered(tmp_path):
     assert refused["refused"] == 20 and refused["answered"] == 0
 
 
-def test_the_capacity_report_compares_the_configurations_and_the_soak_with_capacity():
-    from loadtest.throughput import format_capacity
+def test_the_capacity_report_takes_medians_over_rounds_and_finds_the_knee_and_8x():
+    from loadtest.throughput import capacity_summary, format_capacity
 
-    def step(policy, c, goodput):
-        return {"policy": {"policy": policy}, "concurrency": c, "goodput_rps": goodput, "answered": 100,
-                "refused": 0, "other_status": {}, "failed": 0, "latency_ms_p50": 10.0, "latency_ms_p99": 20.0,
-                "refusal_ms_p50": None, "edge_rss_mb": 900.0}
+    def step(policy, c, goodput, rnd=0):
+        return {"round": rnd, "policy": {"policy": policy}, "concurrency": c, "goodput_rps": goodput,
+                "answered": 100, "refused": 0, "other_status": {}, "failed": 0, "latency_ms_p50": 10.0,
+                "latency_ms_p99": 20.0, "refusal_ms_p50": None, "edge_rss_mb": 900.0}
 
     soak = {"requests": 1000, "concurrency": 64, "policy": {"policy": "fast"}, "rss_mb_before": 900.0,
             "rss_mb_after": 905.0, "answered": 990, "refused": 10, "failed": 0, "seconds": 10.0,
             "goodput_rps": 180.0, "latency_ms_p50": 300.0, "latency_ms_p99": 500.0}
-    res = {"frame_bytes": 119_000, "requests_per_step": 100, "raw_pipeline_per_s": {"1": 150.0, "8": 170.0},
-           "configs": {"before": {"steps": [step("fast", 8, 90.0), step("fast", 64, 60.0)], "soak": None},
-                       "now": {"steps": [step("fast", 8, 200.0), step("fast", 64, 190.0)], "soak": soak}}}
+    # now: 4 connections reach 190 of the best median 200 (95%); 32 = 8 x 4 keeps 170 (median of 3 rounds)
+    now = [step("fast", 4, g, r) for r, g in enumerate((190.0, 150.0, 195.0))]
+    now += [step("fast", 8, g, r) for r, g in enumerate((200.0, 201.0, 100.0))]
+    now += [step("fast", 32, g, r) for r, g in enumerate((170.0, 300.0, 160.0))]
+    now += [step("fast", 64, g, r) for r, g in enumerate((150.0, 150.0, 150.0))]
+    before = [step("fast", 4, 90.0), step("fast", 8, 80.0), step("fast", 64, 60.0)]
+    sm = capacity_summary(now)["fast"]
+    assert sm["median_goodput"] == {4: 190.0, 8: 200.0, 32: 170.0, 64: 150.0}
+    assert sm["capacity"] == 200.0 and sm["capacity_at"] == 8 and sm["knee"] == 4
+    assert sm["at_8x"] == 170.0 / 200.0 and sm["top"] == 64 and sm["at_top"] == 0.75
+    assert capacity_summary(before)["fast"]["at_8x"] is None  # 32 connections were not measured
+    res = {"frame_bytes": 119_000, "requests_per_step": 100, "rounds": 3,
+           "raw_pipeline_per_s": {"1": 150.0, "8": 170.0},
+           "configs": {"before": {"steps": before, "soak": None}, "now": {"steps": now, "soak": soak}}}
     text = format_capacity(res)
-    assert "now fast: capacity 200.0/s (at 8 connections); at 64 connections 190.0/s = 95% of it" in text
+    assert ("now fast: capacity 200.0/s (at 8 connections; reached, within 95%, at 4); at 8x (32 connections) "
+            "170.0/s = 85% of capacity; at 64 connections 75%; vs the raw pipeline at batch 8: 118%") in text
+    assert "before fast: capacity 90.0/s (at 4 connections; reached, within 95%, at 4); at 8x (32 connections) " \
+           "not measured" in text
     assert "now fast: soak at 64 connections 180.0/s = 90% of capacity" in text
     assert "fast: capacity now / before = 2.22" in text
     assert "RSS 900 -> 905 MB; answered 990, 503 10, failed 0; goodput 180.0/s over 10 s" in text
+
+
+def test_a_variant_is_a_name_and_service_settings_and_anything_else_is_refused():
+    from loadtest.throughput import parse_variant
+
+    assert parse_variant("t2:EDGECLOUD_EDGE_THREADS=2,EDGECLOUD_CLOUD_THREADS=1") == (
+        "t2", {"EDGECLOUD_EDGE_THREADS": "2", "EDGECLOUD_CLOUD_THREADS": "1"})
+    for bad in ("t2", ":EDGECLOUD_EDGE_THREADS=2", "t2:", "t2:PATH=/tmp", "t2:EDGECLOUD_EDGE_THREADS"):
+        with pytest.raises(ValueError, match="--variant"):
+            parse_variant(bad)
