@@ -209,27 +209,38 @@ def capacity_benchmark(frames: Sequence[Frame], *, configs: Mapping[str, Mapping
     return results
 
 
+def _median_of(rows: Sequence[Mapping[str, Any]], key: str) -> float | None:
+    values = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.median(values)) if values else None
+
+
 #: A closed-loop step "reaches capacity" when its goodput is within this share of the best step's.
 KNEE = 0.95
 
 
 def capacity_summary(steps: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Per policy: the median goodput of each concurrency over the rounds, the capacity (the best median),
-    the knee (the fewest connections whose median is within :data:`KNEE` of it), and the goodput at 8 times
-    the knee's connections over the capacity (``None`` when the sweep does not reach that many)."""
+    """Per policy: the median goodput of each concurrency over the rounds (with its range, the medians of
+    the rounds' p50 and p99, and the 503s of all rounds), the capacity (the best median), the knee (the
+    fewest connections whose median is within :data:`KNEE` of it), and the goodput at 8 times the knee's
+    connections over the capacity (``None`` when the sweep does not reach that many)."""
     out: dict[str, dict[str, Any]] = {}
     for pol in sorted({r["policy"].get("policy", "") for r in steps}):
-        by_c: dict[int, list[float]] = {}
+        by_c: dict[int, list[Mapping[str, Any]]] = {}
         for r in steps:
             if r["policy"].get("policy", "") == pol:
-                by_c.setdefault(int(r["concurrency"]), []).append(float(r["goodput_rps"]))
-        med = {c: float(np.median(v)) for c, v in sorted(by_c.items())}
+                by_c.setdefault(int(r["concurrency"]), []).append(r)
+        med = {c: float(np.median([r["goodput_rps"] for r in rs])) for c, rs in sorted(by_c.items())}
         cap_c = max(med, key=lambda c: med[c])
         cap = med[cap_c]
         knee = min(c for c, g in med.items() if g >= KNEE * cap)
         over = med.get(8 * knee)
         top = max(med)
-        out[pol] = {"median_goodput": med, "spread": {c: (min(v), max(v)) for c, v in sorted(by_c.items())},
+        out[pol] = {"median_goodput": med,
+                    "spread": {c: (min(r["goodput_rps"] for r in rs), max(r["goodput_rps"] for r in rs))
+                               for c, rs in by_c.items()},
+                    "latency_ms": {c: tuple(_median_of(rs, k) for k in ("latency_ms_p50", "latency_ms_p99"))
+                                   for c, rs in by_c.items()},
+                    "refused": {c: sum(int(r["refused"]) for r in rs) for c, rs in by_c.items()},
                     "capacity": cap, "capacity_at": cap_c, "knee": knee,
                     "at_8x": None if over is None else over / max(cap, 1e-9),
                     "top": top, "at_top": med[top] / max(cap, 1e-9)}
@@ -263,7 +274,11 @@ def format_capacity(res: Mapping[str, Any]) -> str:
     summaries = {name: capacity_summary(c["steps"]) for name, c in res["configs"].items()}
     for name, c in res["configs"].items():
         for pol, sm in summaries[name].items():
-            med = ", ".join(f"{k}: {v:.0f}" for k, v in sm["median_goodput"].items())
+            med = "; ".join(
+                f"{k}: {v:.0f} [{sm['spread'][k][0]:.0f}-{sm['spread'][k][1]:.0f}] "
+                f"({na(sm['latency_ms'][k][0], '.0f')} / {na(sm['latency_ms'][k][1], '.0f')} ms)"
+                + (f", {sm['refused'][k]:,} 503s" if sm["refused"][k] else "")
+                for k, v in sm["median_goodput"].items())
             eight = ("not measured" if sm["at_8x"] is None
                      else f"{sm['median_goodput'][8 * sm['knee']]:.1f}/s = {100 * sm['at_8x']:.0f}% of capacity")
             lines.append(f"{name} {pol}: median goodput by connections {{{med}}}")

@@ -84,6 +84,8 @@ def test_the_capacity_report_takes_medians_over_rounds_and_finds_the_knee_and_8x
             "170.0/s = 85% of capacity; at 64 connections 75%; vs the raw pipeline at batch 8: 118%") in text
     assert "before fast: capacity 90.0/s (at 4 connections; reached, within 95%, at 4); at 8x (32 connections) " \
            "not measured" in text
+    assert ("now fast: median goodput by connections {4: 190 [150-195] (10 / 20 ms); 8: 200 [100-201] (10 / 20 ms); "
+            "32: 170 [160-300] (10 / 20 ms); 64: 150 [150-150] (10 / 20 ms)}") in text
     assert "now fast: soak at 64 connections 180.0/s = 90% of capacity" in text
     assert "fast: capacity now / before = 2.22" in text
     assert "RSS 900 -> 905 MB; answered 990, 503 10, failed 0; goodput 180.0/s over 10 s" in text
