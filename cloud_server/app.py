@@ -153,7 +153,8 @@ def create_app(settings: CloudSettings, *, predictor: Any = None) -> FastAPI:
         t0 = time.perf_counter()
         data = await read_image(request, settings.max_body_bytes)
         pred = state["predictor"]
-        x = await asyncio.to_thread(lambda: pred.preprocessor(decode_image(data, max_pixels=settings.max_pixels)))
+        x = await asyncio.to_thread(lambda: pred.preprocessor(decode_image(data, max_pixels=settings.max_pixels,
+                                                                                 png_decoder=settings.png_decoder)))
         t1 = time.perf_counter()
         batcher: DynamicBatcher = state["batcher"]
         metrics.depth.set(batcher.depth)

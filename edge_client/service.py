@@ -171,7 +171,8 @@ class EdgeService:
 
     def _preprocess(self, image: bytes) -> Any:
         t = time.perf_counter()
-        x = self.fast.preprocessor(decode_image(image, max_pixels=self.settings.max_pixels))
+        x = self.fast.preprocessor(decode_image(image, max_pixels=self.settings.max_pixels,
+                                                png_decoder=self.settings.png_decoder))
         return x, 1e3 * (time.perf_counter() - t)
 
     async def _fast_predict(self, image: bytes) -> Any:

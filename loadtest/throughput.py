@@ -100,7 +100,8 @@ def format_throughput(res: Mapping[str, Any]) -> str:
 #: and the congestion-aware c_slow are code, not settings: both configurations have them.)
 BEFORE = {"EDGECLOUD_EDGE_HTTP_STACK": "asyncio", "EDGECLOUD_EDGE_THREADS": "2",
           "EDGECLOUD_EDGE_BATCH_MAX_SIZE": "1", "EDGECLOUD_EDGE_DECODE_WORKERS": "1",
-          "EDGECLOUD_CLOUD_HTTP_STACK": "asyncio", "EDGECLOUD_EDGE_ADMISSION_WAIT_S": "0"}
+          "EDGECLOUD_CLOUD_HTTP_STACK": "asyncio", "EDGECLOUD_EDGE_ADMISSION_WAIT_S": "0",
+          "EDGECLOUD_EDGE_PNG_DECODER": "pil", "EDGECLOUD_CLOUD_PNG_DECODER": "pil"}
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, str]]:

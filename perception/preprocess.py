@@ -32,8 +32,25 @@ DEFAULT_MEAN = (0.365, 0.367, 0.363)
 DEFAULT_STD = (0.217, 0.221, 0.227)
 
 
-def decode_image(data: bytes, *, max_pixels: int = 40_000_000) -> Image.Image:
-    """Decode PNG or JPEG bytes to an RGB :class:`PIL.Image.Image`, refusing anything else.
+def _fast_png() -> Any:
+    """``imagecodecs.spng_decode`` (libspng) where imagecodecs is installed, else ``None``."""
+    try:
+        import imagecodecs
+    except ImportError:
+        return None
+    return imagecodecs.spng_decode if imagecodecs.SPNG.available else None
+
+
+_SPNG = _fast_png()
+
+
+def decode_image(data: bytes, *, max_pixels: int = 40_000_000,
+                 png_decoder: str = "auto") -> Image.Image | NDArray[np.uint8]:
+    """Decode PNG or JPEG bytes to RGB, refusing anything else: a :class:`PIL.Image.Image`, or for an 8-bit
+    RGB PNG with ``png_decoder="auto"`` and imagecodecs installed, the ``uint8`` ``(H, W, 3)`` array that
+    libspng decodes (the same pixels as Pillow's, in about a quarter less CPU time on the 360x200 frames the
+    load tests send). Pillow reads the header either way, so the format and the pixel limit are checked
+    before any pixel is decoded.
 
     Raises:
         DecodeError: empty, truncated or corrupt bytes.
@@ -54,6 +71,10 @@ def decode_image(data: bytes, *, max_pixels: int = 40_000_000) -> Image.Image:
                 raise DecodeError(f"image has no pixels ({w}x{h})")
             if w * h > max_pixels:
                 raise ImageTooLargeError(f"image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels")
+            if png_decoder == "auto" and _SPNG is not None and img.format == "PNG" and img.mode == "RGB":
+                arr = _SPNG(data)
+                if arr.dtype == np.uint8 and arr.shape == (h, w, 3):
+                    return arr
             img.load()
     except (UnsupportedFormatError, ImageTooLargeError, DecodeError):
         raise
@@ -61,7 +82,7 @@ def decode_image(data: bytes, *, max_pixels: int = 40_000_000) -> Image.Image:
         raise ImageTooLargeError(str(exc)) from None
     except UnidentifiedImageError:
         raise DecodeError("bytes are not a decodable image") from None
-    except (OSError, SyntaxError, ValueError) as exc:  # truncated or corrupt data
+    except (OSError, SyntaxError, ValueError, RuntimeError) as exc:  # truncated or corrupt (SpngError: RuntimeError)
         raise DecodeError(f"image could not be decoded: {exc}") from None
     return img.convert("RGB") if img.mode != "RGB" else img
 

@@ -37,6 +37,9 @@ class ServiceSettings(BaseSettings):
         "pure-Python asyncio loop and h11 (what uvicorn runs without its standard extra)")
     assets: Path | None = Field(None, description="folder of the shipped models (default: the package's)")
     threads: int = Field(2, ge=1, le=64, description="torch intra-op threads")
+    png_decoder: Literal["auto", "pil"] = Field(
+        "auto", description="auto: 8-bit RGB PNGs are decoded by libspng (imagecodecs; the same pixels in less CPU), "
+        "everything else by Pillow; pil: Pillow for every image")
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)
     max_pixels: int = Field(40_000_000, ge=64)
     zenoh_enabled: bool = False

@@ -95,3 +95,20 @@ def test_preprocessor_round_trips_its_settings():
     assert Preprocessor.from_dict(PRE.to_dict()) == PRE
     with pytest.raises(ValueError):
         Preprocessor(height=8, width=128)
+
+
+def test_an_rgb_png_decodes_to_the_same_pixels_with_libspng_as_with_pillow():
+    pytest.importorskip("imagecodecs")
+    from loadtest.stream import generated_stream
+
+    for f in generated_stream(3, seed=11).frames:
+        fast, ref = decode_image(f.data), decode_image(f.data, png_decoder="pil")
+        assert isinstance(fast, np.ndarray) and isinstance(ref, Image.Image)
+        np.testing.assert_array_equal(fast, np.asarray(ref))
+        np.testing.assert_array_equal(Preprocessor(54, 96)(fast), Preprocessor(54, 96)(ref))
+    png = _encode(Image.new("RGB", (64, 32), (10, 20, 30)), "PNG")
+    with pytest.raises(DecodeError):
+        decode_image(png[: len(png) - 20])  # truncated: libspng's error is a DecodeError too
+    for mode in ("L", "P", "RGBA"):  # other modes take Pillow's path, to RGB
+        img = decode_image(_encode(Image.new(mode, (8, 8)), "PNG"))
+        assert isinstance(img, Image.Image) and img.mode == "RGB"
