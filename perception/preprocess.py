@@ -1,8 +1,9 @@
 """The one preprocessing definition shared by the edge and the cloud: bytes or arrays in, a model tensor out.
 
-Any PNG or JPEG (RGB, grayscale, palette or with alpha; any size) is decoded with Pillow, converted to RGB,
-resized to the model's input with an antialiased bilinear filter, scaled to [0, 1] and standardized with
-fixed per-channel statistics. Rendered frames (``uint8`` arrays of shape ``(H, W, 3)``) go through the
+Any PNG or JPEG (RGB, grayscale, palette or with alpha; any size) is decoded with Pillow (8-bit RGB PNGs
+with libspng where imagecodecs is installed: the same pixels in less CPU), converted to RGB, resized to the
+model's input with an antialiased bilinear filter, scaled to [0, 1] and standardized with fixed per-channel
+statistics. Rendered frames (``uint8`` arrays of shape ``(H, W, 3)``) go through the
 same path, so a model never sees two kinds of input.
 
 Errors are typed (see :mod:`perception.errors`) so that a service maps them to HTTP answers in one place:
@@ -15,7 +16,7 @@ from __future__ import annotations
 import io
 import warnings
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,11 +42,12 @@ def _fast_png() -> Any:
     return imagecodecs.spng_decode if imagecodecs.SPNG.available else None
 
 
+#: Looked up at import (about 60 ms), not on a service's first frame.
 _SPNG = _fast_png()
 
 
 def decode_image(data: bytes, *, max_pixels: int = 40_000_000,
-                 png_decoder: str = "auto") -> Image.Image | NDArray[np.uint8]:
+                 png_decoder: Literal["auto", "pil"] = "auto") -> Image.Image | NDArray[np.uint8]:
     """Decode PNG or JPEG bytes to RGB, refusing anything else: a :class:`PIL.Image.Image`, or for an 8-bit
     RGB PNG with ``png_decoder="auto"`` and imagecodecs installed, the ``uint8`` ``(H, W, 3)`` array that
     libspng decodes (the same pixels as Pillow's, in about a quarter less CPU time on the 360x200 frames the
