@@ -165,13 +165,16 @@ def lambda_sweep(
     Returns ``points`` (one row per lambda: per policy its total reward, mean loss, mean cost and slow share,
     and the selector's improvement over the best of Fast, Slow and Random with the bootstrap std of that
     difference; ``ceiling``: the best cut in the order of the selectors' score, chosen in hindsight, which
-    bounds what any table keyed on that score earns), ``apgr`` of the selector's and the oracle's curves, and
-    the fixed policies' losses.
+    bounds what any table keyed on that score earns; in Theorem 1's accounting also ``ceiling_knows_slow``,
+    the best cut in the order of the realized gap ``L(y_fast, y_slow)``: what the perfect Lemma 1 ranking, a
+    score that knew the slow answer before calling, earns against the truth), ``apgr`` of the selector's and
+    the oracle's curves, and the fixed policies' losses.
     """
     reference = ACCOUNTINGS[accounting][0]
     yf, ys, yt = pairs["y_fast"], pairs["y_slow"], pairs["y_true"]
     scores = _scores(pairs)
     lf, ls = stream_losses(yf, ys, y_true=yt, reference=reference)
+    gap_l1 = stream_losses(yf, ys, reference="slow")[0]  # Lemma 1's realized gap: known only after the call
     sel = dict(selectors(cal, cal_pairs))
     names = [k for k in ("selector:empirical", "selector:empirical(theorem1)") if k in sel]
     oracle = OraclePolicy(reference=reference)
@@ -204,6 +207,15 @@ def lambda_sweep(
             row["ceiling"] = {"score": feature, "total_reward": r_cut, "slow_share": float(cut.actions.mean()),
                               "best_fixed": best, "improvement": (r_cut - r_best) / abs(r_best) if r_best else 0.0,
                               "gap_to_oracle": (r_oracle - r_cut) / abs(r_oracle)}
+        if reference == "true":  # the best cut in the order of the realized gap to the slow answer
+            delta = scored["slow"].reward - scored["fast"].reward
+            cut = score_actions("ceiling", best_threshold(gap_l1, delta).astype(np.int8), yf, ys, costs,
+                                w, loss_fast=lf, loss_slow=ls)
+            r_cut = float(cut.reward.sum())
+            row["ceiling_knows_slow"] = {
+                "score": "L(y_fast, y_slow)", "total_reward": r_cut, "slow_share": float(cut.actions.mean()),
+                "best_fixed": best, "improvement": (r_cut - r_best) / abs(r_best) if r_best else 0.0,
+                "gap_to_oracle": (r_oracle - r_cut) / abs(r_oracle)}
         for k in names:
             r_sel = row["policies"][k]["total_reward"]
             diff = scored[k].reward - scored[best].reward
@@ -230,7 +242,8 @@ def sweep_checks(sweep: dict[str, Any], selector: str = "selector:empirical", *,
     band = [r for r in rows if oracle_band[0] <= r["policies"]["oracle"]["slow_share"] <= oracle_band[1]]
     at_band = [{"lam": r["lam"], "oracle_slow_share": r["policies"]["oracle"]["slow_share"],
                 "selector_slow_share": r["policies"][selector]["slow_share"],
-                **r["vs_best_fixed"][selector], "ceiling": r.get("ceiling")} for r in band]
+                **r["vs_best_fixed"][selector], "ceiling": r.get("ceiling"),
+                "ceiling_knows_slow": r.get("ceiling_knows_slow")} for r in band]
     return {"selector": selector, "apgr": sweep["apgr"][selector], "apgr_oracle": sweep["apgr"]["oracle"],
             "worst_lam": worst["lam"], "worst_difference": v["difference"],
             "worst_difference_in_std": v["difference"] / max(v["difference_std"], 1e-300),

@@ -83,6 +83,11 @@ def _format_checks(c: dict[str, Any]) -> str:
                          f"{100 * cut['improvement']:+.2f}% over {cut['best_fixed']}, "
                          f"{100 * cut['gap_to_oracle']:.2f}% from the oracle, "
                          f"{100 * cut['slow_share']:.1f}% slow calls")
+        if (cut := r.get("ceiling_knows_slow")) is not None:
+            lines.append(f"    the best cut on the realized {cut['score']} in hindsight (a score that knew the slow "
+                         f"answer): {100 * cut['improvement']:+.2f}% over {cut['best_fixed']}, "
+                         f"{100 * cut['gap_to_oracle']:.2f}% from the oracle, "
+                         f"{100 * cut['slow_share']:.1f}% slow calls")
     if not c["at_oracle_band"]:
         lines.append(f"no lambda of the sweep has the oracle offloading {100 * c['oracle_band'][0]:.0f}-"
                      f"{100 * c['oracle_band'][1]:.0f}%: widen or refine the sweep")

@@ -103,3 +103,21 @@ def test_the_lambda_sweep_grades_and_its_checks_read_it(scored):
     for r in sweep["points"]:
         lo, hi = r["policies"]["selector:empirical"]["loss_ci"]
         assert 0 <= lo <= r["policies"]["selector:empirical"]["mean_loss"] <= hi
+
+
+def test_theorem1_sweep_reports_what_knowing_the_slow_answer_would_earn(scored):
+    cal, cal_pairs, test = scored
+    costs = Costs(c_fast=0.0, c_slow=0.017)
+    lams = np.logspace(-3, 1, 9)
+    t1 = lambda_sweep(test, cal, costs, lams, accounting="theorem1", cal_pairs=cal_pairs, bootstrap=20)
+    l1 = lambda_sweep(test, cal, costs, lams, accounting="lemma1", cal_pairs=cal_pairs, bootstrap=20)
+    assert all("ceiling_knows_slow" not in r for r in l1["points"])  # in Lemma 1 it is the oracle itself
+    for r in t1["points"]:
+        p, k = r["policies"], r["ceiling_knows_slow"]
+        assert max(p["fast"]["total_reward"], p["slow"]["total_reward"]) - 1e-9 <= k["total_reward"]
+        assert k["total_reward"] <= p["oracle"]["total_reward"] + 1e-9
+        # the slow model errs 5x less than the fast one here: its answer ranks the true gain better than the
+        # tier's noisy score does
+        assert k["total_reward"] >= r["ceiling"]["total_reward"] - 1e-9
+    band = sweep_checks(t1, "selector:empirical(theorem1)")["at_oracle_band"]
+    assert all(b["ceiling_knows_slow"] is not None for b in band)
