@@ -61,7 +61,8 @@ def data_roles(slow: dict[str, Any], fast: DistillConfig, calibration: tuple[str
         {"role": "fast.train", "split": "train", "start": fast.train_start, "n": fast.n_train, "seed": fast.seed,
          "used_for": "distillation, the gap head, quantization-aware training and its observers"},
         {"role": "fast.val", "split": "calibration", "start": fast.val_start, "n": fast.n_val, "seed": fast.seed,
-         "used_for": "the fast tier's per-epoch validation (reported; no selection, no early stopping)"},
+         "used_for": "the fast tier's per-epoch validation (reported; no epoch is selected, no early stopping) "
+                     "and the adoption checks between trained tiers"},
         {"role": "selector.calibration", "split": calibration[0], "start": calibration[1], "n": calibration[2],
          "seed": seed, "used_for": "the selector's gap table, epsilon and M"},
         {"role": "evaluation.test", "split": "test", "start": 0, "n": n_test, "seed": seed,
