@@ -174,7 +174,7 @@ def lambda_sweep(
     yf, ys, yt = pairs["y_fast"], pairs["y_slow"], pairs["y_true"]
     scores = _scores(pairs)
     lf, ls = stream_losses(yf, ys, y_true=yt, reference=reference)
-    gap_l1 = stream_losses(yf, ys, reference="slow")[0]  # Lemma 1's realized gap: known only after the call
+    gap_l1 = lf if reference == "slow" else stream_losses(yf, ys, reference="slow")[0]  # Lemma 1's realized gap
     sel = dict(selectors(cal, cal_pairs))
     names = [k for k in ("selector:empirical", "selector:empirical(theorem1)") if k in sel]
     oracle = OraclePolicy(reference=reference)
@@ -199,23 +199,21 @@ def lambda_sweep(
         best = max(("fast", "slow", "random"), key=lambda k: row["policies"][k]["total_reward"])
         r_best = row["policies"][best]["total_reward"]
         r_oracle = row["policies"]["oracle"]["total_reward"]
-        if feature in scores:  # the best that any table keyed on the selectors' score could do here
-            delta = scored["slow"].reward - scored["fast"].reward
-            cut = score_actions("ceiling", best_threshold(scores[feature], delta).astype(np.int8), yf, ys, costs,
-                                w, loss_fast=lf, loss_slow=ls)
+        # hindsight cuts: the best that any table keyed on the selectors' score could do here, and (against the
+        # truth) the best that the realized gap to the slow answer, known only after the call, could do
+        orders = {"ceiling": (feature, scores.get(feature))}
+        if reference == "true":
+            orders["ceiling_knows_slow"] = ("L(y_fast, y_slow)", gap_l1)
+        delta = scored["slow"].reward - scored["fast"].reward
+        for key, (label, order) in orders.items():
+            if order is None:
+                continue
+            cut = score_actions(key, best_threshold(order, delta).astype(np.int8), yf, ys, costs, w,
+                                loss_fast=lf, loss_slow=ls)
             r_cut = float(cut.reward.sum())
-            row["ceiling"] = {"score": feature, "total_reward": r_cut, "slow_share": float(cut.actions.mean()),
-                              "best_fixed": best, "improvement": (r_cut - r_best) / abs(r_best) if r_best else 0.0,
-                              "gap_to_oracle": (r_oracle - r_cut) / abs(r_oracle)}
-        if reference == "true":  # the best cut in the order of the realized gap to the slow answer
-            delta = scored["slow"].reward - scored["fast"].reward
-            cut = score_actions("ceiling", best_threshold(gap_l1, delta).astype(np.int8), yf, ys, costs,
-                                w, loss_fast=lf, loss_slow=ls)
-            r_cut = float(cut.reward.sum())
-            row["ceiling_knows_slow"] = {
-                "score": "L(y_fast, y_slow)", "total_reward": r_cut, "slow_share": float(cut.actions.mean()),
-                "best_fixed": best, "improvement": (r_cut - r_best) / abs(r_best) if r_best else 0.0,
-                "gap_to_oracle": (r_oracle - r_cut) / abs(r_oracle)}
+            row[key] = {"score": label, "total_reward": r_cut, "slow_share": float(cut.actions.mean()),
+                        "best_fixed": best, "improvement": (r_cut - r_best) / abs(r_best) if r_best else 0.0,
+                        "gap_to_oracle": (r_oracle - r_cut) / abs(r_oracle)}
         for k in names:
             r_sel = row["policies"][k]["total_reward"]
             diff = scored[k].reward - scored[best].reward

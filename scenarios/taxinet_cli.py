@@ -78,16 +78,14 @@ def _format_checks(c: dict[str, Any]) -> str:
         lines.append(f"at lambda {r['lam']:.2e} (oracle offloads {100 * r['oracle_slow_share']:.1f}%): selector "
                      f"{100 * r['improvement']:+.2f}% over {r['best_fixed']}, {100 * r['gap_to_oracle']:.2f}% from "
                      f"the oracle, {100 * r['selector_slow_share']:.1f}% slow calls")
-        if (cut := r.get("ceiling")) is not None:
-            lines.append(f"    the best cut on {cut['score']} in hindsight (no table keyed on it does better): "
-                         f"{100 * cut['improvement']:+.2f}% over {cut['best_fixed']}, "
-                         f"{100 * cut['gap_to_oracle']:.2f}% from the oracle, "
-                         f"{100 * cut['slow_share']:.1f}% slow calls")
-        if (cut := r.get("ceiling_knows_slow")) is not None:
-            lines.append(f"    the best cut on the realized {cut['score']} in hindsight (a score that knew the slow "
-                         f"answer): {100 * cut['improvement']:+.2f}% over {cut['best_fixed']}, "
-                         f"{100 * cut['gap_to_oracle']:.2f}% from the oracle, "
-                         f"{100 * cut['slow_share']:.1f}% slow calls")
+        for key, what in (("ceiling", "(no table keyed on it does better)"),
+                          ("ceiling_knows_slow", "(a score that knew the slow answer)")):
+            if (cut := r.get(key)) is not None:
+                name = cut["score"] if key == "ceiling" else f"the realized {cut['score']}"
+                lines.append(f"    the best cut on {name} in hindsight {what}: "
+                             f"{100 * cut['improvement']:+.2f}% over {cut['best_fixed']}, "
+                             f"{100 * cut['gap_to_oracle']:.2f}% from the oracle, "
+                             f"{100 * cut['slow_share']:.1f}% slow calls")
     if not c["at_oracle_band"]:
         lines.append(f"no lambda of the sweep has the oracle offloading {100 * c['oracle_band'][0]:.0f}-"
                      f"{100 * c['oracle_band'][1]:.0f}%: widen or refine the sweep")
