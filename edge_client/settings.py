@@ -8,7 +8,7 @@ import socket
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, FilePath, PrivateAttr, SecretStr, field_validator, model_validator
+from pydantic import Field, FilePath, SecretStr, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from selector.policies import ServingEstimator, ServingPolicy
@@ -108,8 +108,6 @@ class EdgeSettings(ServiceSettings):
     max_waiting: int = Field(1024, ge=0, description="requests waiting for a slot at once; more get a 503 at "
                              "once (each holds its socket and a little over 64 kB of its body)")
 
-    _robot_tokens: dict[str, SecretStr] | None = PrivateAttr(None)
-
     @field_validator("lam")
     @classmethod
     def _finite(cls, v: float) -> float:
@@ -119,18 +117,15 @@ class EdgeSettings(ServiceSettings):
 
 
     @model_validator(mode="after")
-    def _read_robot_tokens(self) -> EdgeSettings:
+    def _check_robot_tokens(self) -> EdgeSettings:
+        # a bad file fails here, naming the variable that set it; the tokens are not kept: the app's
+        # serving.auth.TokenFile holds them (and reads the file again when it changes)
         if self.robot_tokens_file is not None:
             try:
-                self._robot_tokens = read_token_file(self.robot_tokens_file)
+                read_token_file(self.robot_tokens_file)
             except TokenFileError as exc:
                 raise ValueError(f"robot_tokens_file (EDGECLOUD_EDGE_ROBOT_TOKENS_FILE): {exc}") from None
         return self
-
-    @property
-    def robot_tokens(self) -> dict[str, SecretStr] | None:
-        """The robots' tokens by robot id, read from :attr:`robot_tokens_file` (``None``: not set)."""
-        return self._robot_tokens
 
     @field_validator("name", "fleet_group")
     @classmethod

@@ -14,6 +14,7 @@ import yaml
 from cloud_server.settings import CloudSettings
 from edge_client.robot import build_parser as robot_parser
 from edge_client.settings import EdgeSettings
+from serving.auth import read_token_file
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
@@ -146,7 +147,7 @@ def test_the_environment_parses_as_the_container_would(name, monkeypatch, site):
     assert z.password.get_secret_value() == secrets[f"/run/secrets/zenoh_{name}"].read_text().strip()
     if name == "edge":
         assert settings.cloud_url == "https://cloud:8001" and settings.cloud_ca is not None
-        assert settings.robot_tokens is not None and set(settings.robot_tokens) == {"robot1"}
+        assert settings.robot_tokens_file is not None and set(read_token_file(settings.robot_tokens_file)) == {"robot1"}
         assert settings.admin_port is not None
 
 

@@ -14,6 +14,7 @@ from cloud_server.settings import CloudSettings
 from edge_client.app import create_app as create_edge
 from edge_client.cloud import CloudClient
 from edge_client.settings import EdgeSettings
+from serving.auth import TokenFile
 from tests.service_helpers import calibration, png, predictor, running
 
 pytestmark = pytest.mark.anyio
@@ -211,7 +212,7 @@ async def test_no_token_or_key_appears_in_logs_bodies_telemetry_or_decisions(tok
             seen.append((await client.get("/metrics")).text)
     seen += [caplog.text, *(str(r.args) for r in caplog.records)]
     settings_obj = EdgeSettings(cloud_token=CLOUD_TOKEN, **settings)
-    seen += [repr(settings_obj), str(settings_obj), settings_obj.model_dump_json(), repr(settings_obj.robot_tokens)]
+    seen += [repr(settings_obj), str(settings_obj), settings_obj.model_dump_json(), repr(TokenFile(tokens_file))]
     assert "degraded_reason" in "".join(seen) and "cloud http_5xx" in "".join(seen)  # the failures were recorded
     assert len(caplog.records) > 0
     for secret in SECRETS:
