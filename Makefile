@@ -60,7 +60,7 @@ certs:
 
 ## test: lint and type-check, then the default test suite (everything but the container stack)
 test: lint
-	$(BIN)/python -m pytest -m 'not compose and not fleet' $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m 'not compose and not fleet' --durations=15 $(PYTEST_ARGS)
 
 ## fleet-test: 20 robots, two linked Zenoh routers, two edges, a Ray Serve cloud of two replicas, and three faults
 fleet-test: install

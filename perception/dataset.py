@@ -14,9 +14,11 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,6 +43,7 @@ __all__ = [
     "generate",
     "iter_generate",
     "read_folder",
+    "render_chunks",
     "render_resized",
     "write_folder",
 ]
@@ -119,6 +122,27 @@ def render_resized(
         targets.append(poses.targets)
         conds.append(poses.condition)
     return [np.concatenate(o) for o in outs], np.concatenate(targets), np.concatenate(conds)
+
+
+_R = TypeVar("_R")
+
+
+@contextmanager
+def render_chunks(fn: Callable[..., _R], jobs: Sequence[tuple[Any, ...]], workers: int) -> Iterator[Iterator[_R]]:
+    """``fn(*job)`` for each of ``jobs`` (chunks for :func:`render_resized`), in order, as an iterator.
+
+    Several jobs are rendered by ``workers`` spawned processes, so the caller works on each result (the
+    teacher's pass) while they render the next. A single job is rendered in this process: a pool would only
+    add its start-up, seconds per worker (each imports numpy, PIL and torch), and overlap nothing."""
+    if len(jobs) <= 1:
+        yield (fn(*job) for job in jobs)
+        return
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(fn, *job) for job in jobs]
+        yield (f.result() for f in futures)
 
 
 def generate(

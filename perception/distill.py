@@ -30,9 +30,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Literal
 
@@ -41,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 
-from perception.dataset import _CHUNK, render_resized
+from perception.dataset import _CHUNK, render_chunks, render_resized
 from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 from perception.preprocess import Preprocessor
 from perception.train import progress_bar, warmup_cosine
@@ -100,7 +98,8 @@ def distillation_set(
     """Render images ``start .. start + n`` of ``split``; the student's inputs and the teacher's outputs.
 
     Returns ``x`` (``uint8``, the student's size), ``y_slow`` and ``y_true`` (normalized) and ``condition``.
-    Chunks are rendered by ``workers`` processes while this one runs the teacher. With ``parts`` (a folder),
+    Chunks are rendered by ``workers`` processes while this one runs the teacher (one chunk, in this process:
+    :func:`perception.dataset.render_chunks`). With ``parts`` (a folder),
     every finished chunk is kept there, so an interrupted render resumes from the chunks it has; the caller
     keys the folder to the set's parameters (:func:`cached_arrays`).
     """
@@ -123,10 +122,8 @@ def distillation_set(
     bar = progress_bar(total=n, desc=desc, unit="img", quiet=quiet)
     bar.update(sum(len(c["x"]) for c in chunks.values()))
     todo = [(b, m) for b, m in bounds if b not in chunks]
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [(b, m, pool.submit(render_resized, split, b, m, seed, sizes)) for b, m in todo]
-        for b, m, fut in futures:
-            (big, small), targets, conds = fut.result()
+    with render_chunks(render_resized, [(split, b, m, seed, sizes) for b, m in todo], workers) as results:
+        for (b, m), ((big, small), targets, conds) in zip(todo, results, strict=True):
             y_slow = teacher(teacher_pre.normalize(big)).astype(np.float32)
             chunk: dict[str, NDArray[Any]] = {"x": small, "y_slow": y_slow, "y_true": targets.astype(np.float32),
                                               "condition": conds}

@@ -212,19 +212,16 @@ def _read_frames(folder: Path, pres: tuple[Preprocessor, Preprocessor], d_sign: 
 
 def _replay(n: int, pres: tuple[Preprocessor, Preprocessor], seed: int, workers: int, quiet: bool) -> _Frames:
     """``n`` generated train-split frames (the base model's own kind), at both models' sizes."""
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
-
-    from perception.dataset import _CHUNK, render_resized
+    from perception.dataset import _CHUNK, render_chunks, render_resized
 
     sizes = ((pres[0].height, pres[0].width), (pres[1].height, pres[1].width))
     parts = []
     bar = progress_bar(total=n, desc="render replay", unit="img", quiet=quiet)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futs = [pool.submit(render_resized, "train", k, min(_CHUNK, n - k), seed, sizes) for k in range(0, n, _CHUNK)]
-        for f in futs:
-            parts.append(f.result())
-            bar.update(len(parts[-1][1]))
+    jobs = [("train", k, min(_CHUNK, n - k), seed, sizes) for k in range(0, n, _CHUNK)]
+    with render_chunks(render_resized, jobs, workers) as results:
+        for part in results:
+            parts.append(part)
+            bar.update(len(part[1]))
     bar.close()
     if not parts:
         return _Frames(np.zeros((0, *sizes[0], 3), np.uint8), np.zeros((0, *sizes[1], 3), np.uint8),

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from perception.dataset import LABEL_COLUMNS, SPLITS, generate, iter_generate, read_folder, write_folder
+from perception.dataset import (
+    LABEL_COLUMNS,
+    SPLITS,
+    generate,
+    iter_generate,
+    read_folder,
+    render_chunks,
+    write_folder,
+)
 from perception.errors import DatasetError
 from perception.runway import Camera, RunwayRenderer
 
@@ -96,3 +104,19 @@ def test_folder_errors(tmp_path):
     images, poses = generate("test", 2, renderer=SMALL)
     with pytest.raises(DatasetError, match="2 images for 1 poses"):
         write_folder(tmp_path / "o", images, poses[:1], d_sign=1.0)
+
+
+def test_a_single_chunk_is_rendered_in_this_process_and_none_starts_nothing():
+    import os
+
+    seen = []
+
+    def job(k):  # a closure: a pool could not even pickle it
+        seen.append(os.getpid())
+        return k * 2
+
+    with render_chunks(job, [(21,)], workers=2) as results:
+        assert list(results) == [42]
+    assert seen == [os.getpid()]
+    with render_chunks(job, [], workers=2) as results:
+        assert list(results) == []

@@ -66,6 +66,15 @@ def test_the_gap_losses_prefer_a_score_that_orders_the_gaps():
     assert gap_loss_fn("nll", torch.log(e), e, 0.25).item() == pytest.approx(0.0, abs=1e-3)
 
 
+@pytest.fixture
+def first_scene(monkeypatch):
+    """The training mechanics drawn with ``taxinet-v1``, six times faster to render than ``xplane`` (the
+    shipped scene): every chunk of 256 images is rendered whole, however few of them a tiny run asks for."""
+    from perception.scenes import ENV
+
+    monkeypatch.setenv(ENV, "taxinet-v1")  # spawned render workers inherit it
+
+
 def _teacher(tmp_path):
     torch.manual_seed(0)
     path = tmp_path / "teacher.pt"
@@ -79,7 +88,7 @@ def _cfg(tmp_path, name, **kw):
     return DistillConfig(**(base | kw))
 
 
-def test_distillation_resumes_to_the_same_weights(tmp_path):
+def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene):
     teacher, pre = _teacher(tmp_path)
     full = distill(_cfg(tmp_path, "full"), teacher, pre, quiet=True)
     assert full is not None and [h["phase"] for h in full["history"]] == ["float", "qat"]
@@ -137,8 +146,8 @@ def test_the_protocol_runs_end_to_end_and_records_where_every_image_went(tmp_pat
     slow = TrainConfig(out=str(tmp_path / "run" / "slow"), n_train=64, n_val=16, n_test=16, epochs=1,
                        batch_size=32, height=32, width=48, warmup_steps=1, checkpoint_every=10, threads=1)
     card = run(tmp_path / "run", slow, _cfg(tmp_path, "run/fast", val_start=16), calibration=("calibration", 48, 64),
-               n_test=32, threads=1, quiet=True)
-    assert card is not None
+               n_test=32, threads=1, quiet=True, scene="taxinet-v1")  # the faster scene to render (first_scene)
+    assert card is not None and card["scene"] == "taxinet-v1"
     assets = tmp_path / "run" / "assets"
     assert {m["architecture"] for m in card["models"].values()} == {"resnet18", "fast_tier"}
     roles = {r["role"]: r for r in card["data"]}
@@ -154,7 +163,7 @@ def test_the_protocol_runs_end_to_end_and_records_where_every_image_went(tmp_pat
     # run again: every stage is found done, nothing is retrained
     before = (tmp_path / "run" / "fast" / "fast_tier_int8.pt").stat().st_mtime_ns
     again = run(tmp_path / "run", slow, _cfg(tmp_path, "run/fast", val_start=16), calibration=("calibration", 48, 64),
-                n_test=32, threads=1, quiet=True, stages=("slow", "fast", "assets"))
+                n_test=32, threads=1, quiet=True, stages=("slow", "fast", "assets"), scene="taxinet-v1")
     assert again is not None and len(again["runs"]) == 2
     assert (tmp_path / "run" / "fast" / "fast_tier_int8.pt").stat().st_mtime_ns == before
     json.dumps(again, allow_nan=False)

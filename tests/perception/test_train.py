@@ -11,6 +11,15 @@ from perception.train import TrainConfig, train
 pytestmark = pytest.mark.model
 
 
+@pytest.fixture(autouse=True)
+def first_scene(monkeypatch):
+    """The training mechanics drawn with ``taxinet-v1``, six times faster to render than the shipped
+    ``xplane``: a tiny run renders whole chunks of 256 images for its few (a test below sets its own scene)."""
+    from perception.scenes import ENV
+
+    monkeypatch.setenv(ENV, "taxinet-v1")
+
+
 def _cfg(tmp_path, name):
     return TrainConfig(out=str(tmp_path / name), n_train=64, n_val=16, n_test=16, epochs=2, batch_size=16,
                        height=32, width=48, warmup_steps=2, checkpoint_every=3, threads=1)
