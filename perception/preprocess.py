@@ -63,8 +63,9 @@ def decode_image(data: bytes, *, max_pixels: int = 40_000_000,
         raise DecodeError("empty image body")
     try:
         with warnings.catch_warnings():
-            # Pillow warns (then errors at 2x) past its own pixel limit; we enforce ours from the header.
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            # Pillow warns past its own pixel limit, which our limit, checked from the header below, replaces;
+            # past twice its limit Image.open raises before the size is known (handled below)
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             img = Image.open(io.BytesIO(data))
             if img.format not in ACCEPTED_FORMATS:
                 raise UnsupportedFormatError(f"image format {img.format} is not accepted (PNG or JPEG)")
@@ -80,8 +81,10 @@ def decode_image(data: bytes, *, max_pixels: int = 40_000_000,
             img.load()
     except (UnsupportedFormatError, ImageTooLargeError, DecodeError):
         raise
-    except (Image.DecompressionBombWarning, Image.DecompressionBombError) as exc:
-        raise ImageTooLargeError(str(exc)) from None
+    except Image.DecompressionBombError:
+        hard = 2 * (Image.MAX_IMAGE_PIXELS or 0)
+        limit = f"the limit of {max_pixels} pixels" if max_pixels <= hard else f"Pillow's limit of {hard} pixels"
+        raise ImageTooLargeError(f"image exceeds {limit}") from None
     except UnidentifiedImageError:
         raise DecodeError("bytes are not a decodable image") from None
     except (OSError, SyntaxError, ValueError, RuntimeError) as exc:  # truncated or corrupt (SpngError: RuntimeError)

@@ -82,10 +82,14 @@ def test_other_formats_are_refused():
 
 
 def test_decompression_bombs_are_refused_from_the_header():
-    bomb = _encode(Image.new("1", (12_000, 12_000)), "PNG")  # 144 Mpx in a few kB
+    bomb = _encode(Image.new("1", (12_000, 12_000)), "PNG")  # 144 Mpx in a few kB, past Pillow's warning
     assert len(bomb) < 100_000
-    with pytest.raises(ImageTooLargeError, match="exceeds"):
+    with pytest.raises(ImageTooLargeError, match="12000x12000 pixels exceeds the limit of 40000000 pixels"):
         decode_image(bomb)
+    # past twice Pillow's limit it refuses before the size is read: the message still names ours
+    huge = _encode(Image.new("1", (20_000, 10_000)), "PNG")
+    with pytest.raises(ImageTooLargeError, match="^image exceeds the limit of 40000000 pixels$"):
+        decode_image(huge)
     with pytest.raises(ImageTooLargeError):
         decode_image(_encode(Image.new("RGB", (100, 100)), "PNG"), max_pixels=5000)
     assert issubclass(ImageTooLargeError, InputError)
