@@ -98,10 +98,10 @@ def distillation_set(
     """Render images ``start .. start + n`` of ``split``; the student's inputs and the teacher's outputs.
 
     Returns ``x`` (``uint8``, the student's size), ``y_slow`` and ``y_true`` (normalized) and ``condition``.
-    Chunks are rendered by ``workers`` processes while this one runs the teacher (one chunk, in this process:
-    :func:`perception.dataset.render_chunks`). With ``parts`` (a folder),
-    every finished chunk is kept there, so an interrupted render resumes from the chunks it has; the caller
-    keys the folder to the set's parameters (:func:`cached_arrays`).
+    Chunks are rendered by ``workers`` processes while this one runs the teacher (a single chunk, in this
+    process: :func:`perception.dataset.render_chunks`). With ``parts`` (a folder), every finished chunk is
+    kept there, so an interrupted render resumes from the chunks it has; the caller keys the folder to the
+    set's parameters (:func:`cached_arrays`).
     """
     sizes = ((teacher_pre.height, teacher_pre.width), (student_pre.height, student_pre.width))
     bounds = []
