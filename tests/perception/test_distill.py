@@ -66,15 +66,6 @@ def test_the_gap_losses_prefer_a_score_that_orders_the_gaps():
     assert gap_loss_fn("nll", torch.log(e), e, 0.25).item() == pytest.approx(0.0, abs=1e-3)
 
 
-@pytest.fixture
-def first_scene(monkeypatch):
-    """The training mechanics drawn with ``taxinet-v1``, six times faster to render than ``xplane`` (the
-    shipped scene): every chunk of 256 images is rendered whole, however few of them a tiny run asks for."""
-    from perception.scenes import ENV
-
-    monkeypatch.setenv(ENV, "taxinet-v1")  # spawned render workers inherit it
-
-
 def _teacher(tmp_path):
     torch.manual_seed(0)
     path = tmp_path / "teacher.pt"

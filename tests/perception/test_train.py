@@ -8,16 +8,7 @@ import torch
 from perception.pipeline import main
 from perception.train import TrainConfig, train
 
-pytestmark = pytest.mark.model
-
-
-@pytest.fixture(autouse=True)
-def first_scene(monkeypatch):
-    """The training mechanics drawn with ``taxinet-v1``, six times faster to render than the shipped
-    ``xplane``: a tiny run renders whole chunks of 256 images for its few (a test below sets its own scene)."""
-    from perception.scenes import ENV
-
-    monkeypatch.setenv(ENV, "taxinet-v1")
+pytestmark = [pytest.mark.model, pytest.mark.usefixtures("first_scene")]  # a test below sets its own scene
 
 
 def _cfg(tmp_path, name):
