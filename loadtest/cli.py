@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from edge_client.settings import DEFAULT_LAM
+from perception.scenes import SCENES
 
 __all__ = ["main"]
 
@@ -197,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     d.add_argument("--new", choices=("night", "overcast", "morning", "afternoon"), default="night",
                    help="the condition the stream switches to")
-    d.add_argument("--new-scene", choices=("taxinet-v1", "xplane"), default=None,
+    d.add_argument("--new-scene", choices=SCENES, default=None,
                    help="render the frames after the switch (and the fresh calibration's) with this scene: a "
                         "change of domain, as real frames are for models trained on another renderer")
     d.add_argument("--day", default="morning,afternoon", help="the conditions of the calibration and of the "

@@ -27,8 +27,9 @@ from typing import Any, Literal
 import numpy as np
 
 from perception.errors import PerceptionError
+from perception.scenes import SCENES
 
-SCENE_CHOICES = ("taxinet-v1", "xplane")
+SCENE_CHOICES = SCENES
 ASSETS_HELP = "folder of the shipped models (default: the package's assets)"
 
 

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 from perception.distill import DistillConfig
 from perception.errors import DatasetError
+from perception.scenes import SCENES
 from perception.train import TrainConfig
 
 if TYPE_CHECKING:
@@ -98,7 +99,7 @@ def _slow_from(assets: Path, dest: Path) -> dict[str, Any]:
 def use_scene(out: Path, scene: str) -> Iterator[None]:
     """Draw every image of this process and its workers with ``scene`` while the block runs; refuse a run
     folder started with another."""
-    from perception.scenes import SCENES, scene_env
+    from perception.scenes import scene_env
 
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; scenes: {', '.join(SCENES)}")
@@ -245,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--slow-from", type=Path, default=None,
                    help="take the slow model from this assets folder instead of training it")
     p.add_argument("--seed", type=int, default=0, help="seed of data, initialization and order")
-    p.add_argument("--scene", choices=("taxinet-v1", "xplane"), default="xplane",
+    p.add_argument("--scene", choices=SCENES, default="xplane",
                    help="the renderer of every image (perception.scenes); recorded in the run and the card")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--n-test", type=int, default=2000, help="test images for the model card's evaluation")

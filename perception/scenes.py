@@ -5,6 +5,9 @@
   centerline, the opposite of TaxiNet's.
 * ``xplane``: :class:`perception.xplane.XPlaneRenderer`, the NASA ULI X-Plane frames' camera, runway and
   light, with TaxiNet's sign of ``d`` (positive left).
+* ``xplane-v2``: ``xplane`` with weather (``XPlaneRenderer(weather=True)``): the aircraft's shadow under a
+  low afternoon sun, cloud shadows, rain under an overcast. Every other draw is ``xplane``'s: the same
+  pose, seed and index give the same frame but for the weather.
 
 Synthetic frames must look like what the shipped models were trained on, so the default scene is the one
 the shipped model card names (``scene``; a card without one predates the field: ``taxinet-v1``), unless
@@ -24,9 +27,9 @@ from perception.runway import RunwayRenderer
 
 __all__ = ["ENV", "SCENES", "TAXINET_D_SIGN", "default_scene", "make_renderer", "scene_env", "scene_of_card"]
 
-SCENES = ("taxinet-v1", "xplane")
+SCENES = ("taxinet-v1", "xplane", "xplane-v2")
 #: The factor that turns a scene's ``d`` into TaxiNet's (positive left of the centerline).
-TAXINET_D_SIGN = {"taxinet-v1": -1.0, "xplane": 1.0}
+TAXINET_D_SIGN = {"taxinet-v1": -1.0, "xplane": 1.0, "xplane-v2": 1.0}
 ENV = "EDGECLOUD_SCENE"
 
 
@@ -56,10 +59,10 @@ def make_renderer(scene: str | None = None) -> RunwayRenderer:
     scene = scene or default_scene()
     if scene == "taxinet-v1":
         return RunwayRenderer()
-    if scene == "xplane":
+    if scene in ("xplane", "xplane-v2"):
         from perception.xplane import XPlaneRenderer
 
-        return XPlaneRenderer()
+        return XPlaneRenderer(weather=scene == "xplane-v2")
     raise DatasetError(f"unknown scene {scene!r}; known: {', '.join(SCENES)}")
 
 

@@ -21,7 +21,9 @@ pitch, roll, height, mounting yaw and offset; asphalt tone, texture and wear; ru
 brightness; terrain colour; sky colours, clouds by X-Plane's cloud types (0 clear, 1 cirrus, 2 scattered,
 3 broken, 4 overcast), haze and fog; the time of day (morning, afternoon, night: near darkness, runway edge
 and centerline lights, threshold and end lights, the aircraft's taxi light); exposure, white balance,
-gamma, vignetting, blur, sensor noise and JPEG compression.
+gamma, vignetting, blur, sensor noise and JPEG compression. With ``weather=True`` (scene ``xplane-v2``),
+also the weather X-Plane renders: the aircraft's own shadow under a low afternoon sun, cloud shadows, rain
+under an overcast (:class:`_Weather`).
 
 Poses, splits and labels are :mod:`perception.runway`'s, with TaxiNet's sign of ``d``: this renderer puts
 the aircraft at ``Y = +d`` (``Y`` to the left of the runway).
@@ -145,8 +147,12 @@ class XPlaneRenderer(RunwayRenderer):
     D_SIGN = 1.0
 
     def __init__(self, camera: XPlaneCamera | None = None, style: RunwayStyle | None = None, *,
-                 randomize: bool = True) -> None:
+                 randomize: bool = True, weather: bool = False) -> None:
         self.xcam = camera or XPlaneCamera()
+        #: scene ``xplane-v2``: shadows by day, rain under an overcast (:meth:`_weather`)
+        self.weather = weather
+        if weather:
+            self.scene = "xplane-v2"
         self.style = style or MWH04
         # the base class's name, for what every renderer offers (the image size)
         self.camera = self.xcam  # type: ignore[assignment]
@@ -210,8 +216,10 @@ class XPlaneRenderer(RunwayRenderer):
     def render(self, poses: Poses, rng: np.random.Generator, *, noise: bool = True) -> NDArray[np.uint8]:
         c = self.xcam
         out = np.empty((len(poses), c.height_px, c.width, 3), dtype=np.uint8)
+        # the weather draws from a stream of its own, so that every other draw is the plain scene's
+        fx = rng.spawn(1)[0] if self.weather else None
         for i in range(len(poses)):
-            out[i] = self._render_xplane(poses, i, rng, noise)
+            out[i] = self._render_xplane(poses, i, rng, noise, fx)
         return out
 
     def _jitter(self, rng: np.random.Generator | None, half: float) -> float:
@@ -251,11 +259,13 @@ class XPlaneRenderer(RunwayRenderer):
             return None
         return (c.width - 1) / 2 + f * float(rel @ rt) / z, (c.height_px - 1) / 2 + f * float(rel @ dn) / z
 
-    def _render_xplane(self, poses: Poses, i: int, rng: np.random.Generator, noise: bool) -> NDArray[np.uint8]:
+    def _render_xplane(self, poses: Poses, i: int, rng: np.random.Generator, noise: bool,
+                       fx: np.random.Generator | None = None) -> NDArray[np.uint8]:
         c, st = self.xcam, self.style
         cond = str(poses.condition[i])
         cloud = int(poses.cloud[i])
         night = cond == "night"
+        wx = _Weather.draw(fx, cond, cloud) if fx is not None else None
         # the camera of this image
         f, (xc, yc, h), (fw, rt, dn) = self._pose_camera(float(poses.d[i]), float(poses.theta[i]),
                                                          float(poses.s[i]), rng)
@@ -308,6 +318,8 @@ class XPlaneRenderer(RunwayRenderer):
         paint &= on_rwy
         paint_lum = rng.uniform(0.72, 0.9) * (1 - 0.5 * rubber) * (1 + 0.05 * grain)
         lum = np.where(paint, paint_lum, asphalt)
+        if wx is not None and wx.wet:  # wet pavement: darker, the paint less bright against it
+            lum = wx.wet_dark * (asphalt + wx.wet_contrast * (lum - asphalt))
         terrain_rgb = np.array([0.62, 0.60, 0.50]) * rng.uniform(0.8, 1.1) + rng.uniform(-0.03, 0.03, 3)
         terrain = (1 + 0.18 * grain + 0.12 * patch)[..., None] * terrain_rgb.astype(np.float32)
         asphalt_rgb = np.array([1.0, 0.99, 0.96], dtype=np.float32) * np.float32(1 + rng.uniform(-0.03, 0.03))
@@ -321,6 +333,8 @@ class XPlaneRenderer(RunwayRenderer):
         if cond == "overcast":
             light *= np.float32(0.95)
         rgb = albedo * light
+        if wx is not None:
+            rgb = rgb * self._shade(wx, poses, i, X, Y, ground, dist)[..., None]
         if night:  # the taxi light: a cone ahead of the aircraft
             ahead = (X - float(poses.s[i])) * math.cos(th) + (Y - float(poses.d[i])) * math.sin(th)
             side = -(X - float(poses.s[i])) * math.sin(th) + (Y - float(poses.d[i])) * math.cos(th)
@@ -351,9 +365,15 @@ class XPlaneRenderer(RunwayRenderer):
         vis = rng.uniform(6000, 25000) * (1 - 0.75 * overcast)  # overcast: 1.5 to 6 km
         if not night and rng.random() < 0.15 + 0.25 * overcast:  # fog, likelier under an overcast
             vis = rng.uniform(500, 3000)
+        if wx is not None and wx.wet:
+            vis = min(vis, wx.rain_vis)
         haze = (1 - np.exp(-dist / vis))[..., None]
         haze_rgb = near
         rgb = np.where(ground[..., None], rgb * (1 - haze) + haze_rgb * haze * (light.mean() if night else 1.0), sky)
+        if wx is not None and wx.wet:  # the wet runway mirrors the sky toward the horizon
+            mirror = wx.mirror * np.clip(1 + elev / 0.12, 0, 1) ** 2 * (0.55 + 0.45 * np.clip(patch + 0.5, 0, 1))
+            mirror = (mirror * on_rwy)[..., None]
+            rgb = rgb * (1 - mirror) + near * mirror
         tree_rgb = np.array([0.42, 0.43, 0.38]) * (0.15 if night else 1.0)
         rgb = np.where(treeline[..., None], tree_rgb * 0.7 + near * 0.3, rgb)
         # -- aircraft parts
@@ -368,6 +388,8 @@ class XPlaneRenderer(RunwayRenderer):
         rgb = np.clip(rgb, 0, 1) ** np.float32(rng.uniform(0.9, 1.1))
         r2 = (np.square(self._u / c.width) + np.square(self._v / c.width))[..., None]
         rgb *= np.float32(1) - np.float32(rng.uniform(0, 0.5)) * r2
+        if wx is not None and wx.drops:
+            _lens_drops(rgb, wx)
         rgb *= 255
         if noise:
             a = np.float32(0.25 * min(1.0, rng.uniform(0.0, 1.3)))
@@ -382,6 +404,34 @@ class XPlaneRenderer(RunwayRenderer):
         if noise and rng.random() < 0.3:
             img = _jpeg(img, int(rng.integers(55, 96)))
         return img
+
+    def _shade(self, wx: _Weather, poses: Poses, i: int, X: Array, Y: Array, ground: NDArray[np.bool_],
+               dist: Array) -> Array:
+        """The share of direct light each ground point gets: the aircraft's own shadow under a low sun
+        behind it (wing, fuselage, tailplane), and the soft shadows of broken clouds."""
+        shade = np.ones(X.shape, dtype=np.float32)
+        if wx.cloud_shadow > 0:
+            ci = ((X * 0.004 + wx.cloud_phase[0]).astype(np.int64) & 255) * 256 + (
+                (Y * 0.004 + wx.cloud_phase[1]).astype(np.int64) & 255)
+            cover = np.clip(self._patch.ravel()[ci] * 3.0 + wx.cloud_bias, 0, 1)
+            shade *= 1 - wx.cloud_shadow * cover * ground
+        if wx.sun_shadow > 0:
+            # the shadow lies within SHADOW_REACH of the camera: only those points are looked at
+            near = np.flatnonzero(ground & (dist < _SHADOW_REACH))
+            x, y = X.ravel()[near], Y.ravel()[near]
+            s, d = float(poses.s[i]), float(poses.d[i])
+            th = math.radians(float(poses.theta[i]))
+            a = (x - s) * math.cos(th) + (y - d) * math.sin(th)  # the aircraft's frame: forward
+            b = -(x - s) * math.sin(th) + (y - d) * math.cos(th)  # and left
+            # the shadow of a part at height z lies z * cot(E) down-sun of it, in the aircraft's frame
+            psi = wx.sun_azimuth - th
+            ua, ub = math.cos(psi) / math.tan(wx.sun_elevation), math.sin(psi) / math.tan(wx.sun_elevation)
+            hit = np.zeros(near.shape, dtype=bool)
+            for a0, a1, b0, b1, z in _CARAVAN:
+                pa, pb = a - z * ua, b - z * ub
+                hit |= (pa >= a0) & (pa <= a1) & (pb >= b0) & (pb <= b1)
+            shade.ravel()[near[hit]] *= np.float32(1 - wx.sun_shadow)
+        return shade
 
     def _draw_lights(self, rgb: Array, rng: np.random.Generator, xc: float, yc: float, h: float,
                      fw: NDArray[np.float64], rt: NDArray[np.float64], dn: NDArray[np.float64], f: float) -> None:
@@ -410,6 +460,87 @@ class XPlaneRenderer(RunwayRenderer):
             col = np.asarray(colour, dtype=np.float32)
             for dy, dx, w in ((0, 0, 1.0), (0, 1, 0.35), (0, -1, 0.35), (1, 0, 0.35), (-1, 0, 0.35)):
                 np.add.at(rgb, (row_i + dy, col_i + dx), (w * bright)[:, None] * col[None, :])
+
+
+#: The Cessna 208B's parts that cast a shadow, as boxes ``(a0, a1, b0, b1, z)`` in the aircraft's frame
+#: (meters forward and left of the reference point, at height ``z``): the high wing (15.9 m span, 1.6 m
+#: chord), the fuselage at four heights, the cowling, the tailplane (6.2 m span).
+_CARAVAN = ((-0.6, 1.0, -7.95, 7.95, 2.9),
+            *((-7.0, 3.0, -0.8, 0.8, z) for z in (0.9, 1.5, 2.1, 2.6)),
+            (3.0, 4.8, -0.65, 0.65, 1.4),
+            (-7.9, -6.3, -3.1, 3.1, 2.2))
+#: No part of that shadow is farther from the camera: the highest part (2.9 m) at the lowest sun (6 deg)
+#: lies 27.6 m down-sun, the parts reach 8 m sideways and 7.9 m back, the camera is 2.2 m off the reference.
+_SHADOW_REACH = 45.0
+
+
+@dataclass(frozen=True)
+class _Weather:
+    """The draws of scene ``xplane-v2``'s weather for one image: X-Plane's afternoons and overcasts are
+    harder than its mornings (the NASA ULI ResNet-18: normalized MSE 0.020 morning, 0.038 afternoon, 0.055
+    overcast); the plain scene has no shadow and no rain at all.
+
+    * afternoon, sun out (cloud types 0-2, and half of the broken skies): the sun low (6 to 25 deg) and
+      behind (its azimuth within 45 deg of straight behind, so the shadows fall ahead): the aircraft's own
+      shadow on the pavement, 50 to 70% darker;
+    * scattered and broken skies by day: the soft shadows of the clouds;
+    * overcast: rain two times in three: wet pavement (darker, paint contrast down by a fifth to a half), the
+      sky mirrored toward the horizon, visibility down to 0.4 to 3 km, and drops on the lens.
+    """
+
+    sun_shadow: float = 0.0
+    sun_azimuth: float = 0.0  # radians from the runway's direction, toward the left (+Y): where shadows fall
+    sun_elevation: float = 0.3
+    cloud_shadow: float = 0.0
+    cloud_bias: float = 0.0
+    cloud_phase: tuple[float, float] = (0.0, 0.0)
+    wet: bool = False
+    wet_dark: float = 1.0
+    wet_contrast: float = 1.0
+    mirror: float = 0.0
+    rain_vis: float = 1e9
+    drops: tuple[tuple[float, float, float, float], ...] = ()  # (x, y, radius in px, brightness), each a drop
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, cond: str, cloud: int) -> _Weather:
+        # a fixed number of draws per image, whatever the condition, so images stay independent of each other
+        u = rng.random(16)
+        drops_u = rng.random((14, 4))
+        kw: dict[str, Any] = {}
+        if cond == "afternoon" and (cloud <= 2 or (cloud == 3 and u[0] < 0.5)):
+            kw.update(sun_shadow=0.5 + 0.2 * u[1], sun_azimuth=math.radians(-45 + 90 * u[2]),
+                      sun_elevation=math.radians(6 + 19 * u[3]))
+        if cond in ("morning", "afternoon") and cloud in (2, 3):
+            kw.update(cloud_shadow=(0.25 + 0.2 * u[4]) * (1.0 if cloud == 3 else 0.6), cloud_bias=-1.0 + 0.8 * u[5],
+                      cloud_phase=(256 * u[6], 256 * u[7]))
+        if cond == "overcast" and u[8] < 2 / 3:
+            n = 3 + int(u[9] * 12)
+            drops = tuple((float(x), float(y), 3 + 11 * float(r), 0.9 + 0.25 * float(b))
+                          for x, y, r, b in drops_u[:n])
+            kw.update(wet=True, wet_dark=0.65 + 0.2 * u[10], wet_contrast=0.5 + 0.3 * u[11], mirror=0.3 + 0.4 * u[12],
+                      rain_vis=400 + 2600 * u[13], drops=drops)
+        return cls(**kw)
+
+
+def _lens_drops(rgb: Array, wx: _Weather) -> None:
+    """Rain drops on the lens (in place): round patches where the image is a blurred, brighter copy of itself."""
+    H, W = rgb.shape[:2]
+    k = 9  # the blur: the mean over an 18 x 18 box
+    pad = np.pad(rgb, ((k, k), (k, k), (0, 0)), mode="edge")
+    cs = np.zeros((H + 2 * k + 1, W + 2 * k + 1, 3), dtype=np.float32)
+    np.cumsum(np.cumsum(pad, 0), 1, out=cs[1:, 1:])
+    for x, y, r, b in wx.drops:
+        cx, cy = x * W, y * H
+        y0, y1 = max(0, int(cy - r)), min(H, int(cy + r) + 1)
+        x0, x1 = max(0, int(cx - r)), min(W, int(cx + r) + 1)
+        if y0 >= y1 or x0 >= x1:
+            continue
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        m = np.square(xx - cx) + np.square(yy - cy) < r * r
+        box = (cs[y0 + 2 * k:y1 + 2 * k, x0 + 2 * k:x1 + 2 * k] - cs[y0:y1, x0 + 2 * k:x1 + 2 * k]
+               - cs[y0 + 2 * k:y1 + 2 * k, x0:x1] + cs[y0:y1, x0:x1]) / np.float32((2 * k) ** 2)
+        region = rgb[y0:y1, x0:x1]
+        region[m] = np.minimum(box[m] * np.float32(b), 1.0)
 
 
 def _tracks(rng: np.random.Generator, n: int) -> Array:

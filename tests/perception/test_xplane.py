@@ -13,7 +13,7 @@ from perception.dataset import read_folder, write_folder
 from perception.errors import DatasetError
 from perception.runway import Poses, RunwayRenderer
 from perception.scenes import SCENES, TAXINET_D_SIGN, default_scene, make_renderer, scene_of_card
-from perception.xplane import XPlaneCamera, XPlaneRenderer
+from perception.xplane import XPlaneCamera, XPlaneRenderer, _Weather
 
 R = XPlaneRenderer()
 
@@ -53,7 +53,7 @@ def test_labels_follow_taxinet_a_positive_d_is_left_of_the_line_and_the_camera_s
     np.testing.assert_allclose(step[moving], 0.5 * np.sin(th[moving]), atol=1e-9)
     v1, _ = RunwayRenderer().trajectory(np.random.default_rng(0), 50, speed=5.0)
     np.testing.assert_allclose(np.diff(v1.d), -0.5 * np.sin(np.radians(v1.theta[1:])), atol=1e-9)
-    assert TAXINET_D_SIGN == {"taxinet-v1": -1.0, "xplane": 1.0}
+    assert TAXINET_D_SIGN == {"taxinet-v1": -1.0, "xplane": 1.0, "xplane-v2": 1.0}
 
 
 def test_day_and_night_frames_look_as_the_real_ones_do_in_the_measurable_ways():
@@ -98,3 +98,48 @@ def test_the_default_scene_is_the_shipped_cards_unless_the_environment_names_one
         default_scene()
     with pytest.raises(DatasetError, match="unknown scene"):
         make_renderer("moon")
+
+
+def test_xplane_v2_is_xplane_with_weather_the_same_poses_and_the_same_frame_where_there_is_none():
+    from perception.dataset import iter_generate
+
+    plain = list(iter_generate("test", 40, seed=0, renderer=R))[0]
+    wet = list(iter_generate("test", 40, seed=0, renderer=make_renderer("xplane-v2")))[0]
+    assert make_renderer("xplane-v2").scene == "xplane-v2" and R.scene == "xplane"
+    (a, pa), (b, pb) = plain, wet
+    np.testing.assert_array_equal(pa.targets, pb.targets)  # the same poses, so the same labels
+    np.testing.assert_array_equal(pa.cloud, pb.cloud)
+    clear_morning = (pa.condition == "morning") & (pa.cloud <= 1)
+    night = pa.condition == "night"
+    assert clear_morning.any() and night.any()
+    np.testing.assert_array_equal(a[clear_morning | night], b[clear_morning | night])  # no weather: xplane's frame
+    # and the same seed gives the same frames
+    again = list(iter_generate("test", 40, seed=0, renderer=make_renderer("xplane-v2")))[0][0]
+    np.testing.assert_array_equal(again, b)
+
+
+def test_a_low_afternoon_sun_behind_casts_the_aircrafts_shadow_ahead_and_rain_wets_the_overcast():
+    w = XPlaneRenderer(weather=True)
+    pose = _poses(1.0, 3.0, 800.0, "afternoon", cloud=0)
+    plain = R.render(pose, np.random.default_rng(5), noise=False)[0].astype(float)
+    sunny = w.render(pose, np.random.default_rng(5), noise=False)[0].astype(float)
+    assert (sunny <= plain + 1e-6).all()  # a shadow only takes light away
+    ground = slice(int(0.3 * w.xcam.height_px), None)
+    darker = (sunny[ground] < 0.7 * plain[ground]).all(axis=-1)
+    assert 0.01 < darker.mean() < 0.6  # a shadow on part of the ground, not everywhere
+    assert (sunny[: int(0.2 * w.xcam.height_px)] == plain[: int(0.2 * w.xcam.height_px)]).all()  # the sky untouched
+    # the draws by condition: the sun casts shadows only in the afternoon, rain falls only under an overcast
+    rng = np.random.default_rng(0)
+    draws = {c: [_Weather.draw(rng, c, 4 if c == "overcast" else 0) for _ in range(600)]
+             for c in ("morning", "afternoon", "overcast", "night")}
+    assert all(x.sun_shadow > 0 for x in draws["afternoon"])
+    assert not any(x.sun_shadow > 0 or x.wet for c in ("morning", "night") for x in draws[c])
+    assert 0.6 < np.mean([x.wet for x in draws["overcast"]]) < 0.73
+    assert all(x.drops for x in draws["overcast"] if x.wet)
+    pose = _poses(1.0, 3.0, 800.0, "overcast", cloud=4)
+    dry = R.render(pose, np.random.default_rng(7), noise=False)[0].astype(float)
+    fx = np.random.default_rng(7).spawn(1)[0]
+    assert _Weather.draw(fx, "overcast", 4).wet  # this seed rains
+    rain = w.render(pose, np.random.default_rng(7), noise=False)[0].astype(float)
+    runway = rain[int(0.6 * w.xcam.height_px):, w.xcam.width // 3: 2 * w.xcam.width // 3]
+    assert runway.std() < dry[int(0.6 * w.xcam.height_px):, w.xcam.width // 3: 2 * w.xcam.width // 3].std()
