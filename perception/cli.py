@@ -300,13 +300,13 @@ def bench_renderer(n: int) -> dict[str, Any]:
     r.render(poses, np.random.default_rng(1))
     dt = time.perf_counter() - t
     c = r.camera
-    return {"images": n, "size": [c.width, c.height_px], "seconds": dt, "images_per_s": n / dt}
+    return {"scene": r.scene, "images": n, "size": [c.width, c.height_px], "seconds": dt, "images_per_s": n / dt}
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     rend = bench_renderer(args.render_n)
-    print(f"renderer: {rend['images_per_s']:.0f} images/s at {rend['size'][0]}x{rend['size'][1]} on one core "
-          f"({rend['images']} images)")
+    print(f"renderer ({rend['scene']}): {rend['images_per_s']:.0f} images/s at {rend['size'][0]}x{rend['size'][1]} "
+          f"on one core ({rend['images']} images)")
     res = bench_models(_assets(args.assets), args.threads, args.repeats)
     res["renderer"] = rend
     print(f"models ({', '.join(f'{k} {v[1]}x{v[2]}' for k, v in res['input'].items())}), {res['threads']} threads, "
