@@ -149,7 +149,7 @@ class XPlaneRenderer(RunwayRenderer):
     def __init__(self, camera: XPlaneCamera | None = None, style: RunwayStyle | None = None, *,
                  randomize: bool = True, weather: bool = False) -> None:
         self.xcam = camera or XPlaneCamera()
-        #: scene ``xplane-v2``: shadows by day, rain under an overcast (:meth:`_weather`)
+        #: scene ``xplane-v2``: shadows by day, rain under an overcast (:class:`_Weather`)
         self.weather = weather
         if weather:
             self.scene = "xplane-v2"
@@ -416,7 +416,7 @@ class XPlaneRenderer(RunwayRenderer):
             cover = np.clip(self._patch.ravel()[ci] * 3.0 + wx.cloud_bias, 0, 1)
             shade *= 1 - wx.cloud_shadow * cover * ground
         if wx.sun_shadow > 0:
-            # the shadow lies within SHADOW_REACH of the camera: only those points are looked at
+            # the shadow lies within _SHADOW_REACH of the camera: only those points are looked at
             near = np.flatnonzero(ground & (dist < _SHADOW_REACH))
             x, y = X.ravel()[near], Y.ravel()[near]
             s, d = float(poses.s[i]), float(poses.d[i])

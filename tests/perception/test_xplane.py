@@ -13,7 +13,7 @@ from perception.dataset import read_folder, write_folder
 from perception.errors import DatasetError
 from perception.runway import Poses, RunwayRenderer
 from perception.scenes import SCENES, TAXINET_D_SIGN, default_scene, make_renderer, scene_of_card
-from perception.xplane import XPlaneCamera, XPlaneRenderer, _Weather
+from perception.xplane import _CARAVAN, _SHADOW_REACH, XPlaneCamera, XPlaneRenderer, _Weather
 
 R = XPlaneRenderer()
 
@@ -143,3 +143,18 @@ def test_a_low_afternoon_sun_behind_casts_the_aircrafts_shadow_ahead_and_rain_we
     rain = w.render(pose, np.random.default_rng(7), noise=False)[0].astype(float)
     runway = rain[int(0.6 * w.xcam.height_px):, w.xcam.width // 3: 2 * w.xcam.width // 3]
     assert runway.std() < dry[int(0.6 * w.xcam.height_px):, w.xcam.width // 3: 2 * w.xcam.width // 3].std()
+
+
+def test_the_aircrafts_shadow_stays_within_the_reach_the_renderer_looks_at():
+    # the renderer tests only ground points within _SHADOW_REACH of the camera: at the lowest sun (6 deg),
+    # from every azimuth it draws, no part's shadow may lie farther (the camera up to 2.47 m right of the
+    # reference point, the mount's offset plus its jitter)
+    a, b = np.mgrid[-80:80:0.25, -80:80:0.25]
+    cot = 1 / math.tan(math.radians(6.0))
+    for psi in np.radians(np.linspace(-70, 70, 29)):  # the sun's +-45 deg and the aircraft's +-25 deg heading
+        hit = np.zeros(a.shape, dtype=bool)
+        for a0, a1, b0, b1, z in _CARAVAN:
+            pa, pb = a - z * cot * math.cos(psi), b - z * cot * math.sin(psi)
+            hit |= (pa >= a0) & (pa <= a1) & (pb >= b0) & (pb <= b1)
+        assert hit.any()
+        assert np.hypot(a[hit], b[hit] + 2.47).max() < _SHADOW_REACH - 5
