@@ -101,21 +101,21 @@ def test_the_default_scene_is_the_shipped_cards_unless_the_environment_names_one
 
 
 def test_xplane_v2_is_xplane_with_weather_the_same_poses_and_the_same_frame_where_there_is_none():
-    from perception.dataset import iter_generate
-
-    plain = list(iter_generate("test", 40, seed=0, renderer=R))[0]
-    wet = list(iter_generate("test", 40, seed=0, renderer=make_renderer("xplane-v2")))[0]
-    assert make_renderer("xplane-v2").scene == "xplane-v2" and R.scene == "xplane"
-    (a, pa), (b, pb) = plain, wet
+    v2 = make_renderer("xplane-v2")
+    assert v2.scene == "xplane-v2" and R.scene == "xplane"
+    pa = R.sample_poses(np.random.default_rng(4), 24, s_range=(0, 2000))
+    pb = v2.sample_poses(np.random.default_rng(4), 24, s_range=(0, 2000))
     np.testing.assert_array_equal(pa.targets, pb.targets)  # the same poses, so the same labels
     np.testing.assert_array_equal(pa.cloud, pb.cloud)
+    a, b = R.render(pa, np.random.default_rng(9)), v2.render(pb, np.random.default_rng(9))
     clear_morning = (pa.condition == "morning") & (pa.cloud <= 1)
     night = pa.condition == "night"
-    assert clear_morning.any() and night.any()
+    weather = (pa.condition == "afternoon") | (pa.condition == "overcast")
+    assert clear_morning.any() and night.any() and weather.any()
     np.testing.assert_array_equal(a[clear_morning | night], b[clear_morning | night])  # no weather: xplane's frame
+    assert (a[weather] != b[weather]).any()
     # and the same seed gives the same frames
-    again = list(iter_generate("test", 40, seed=0, renderer=make_renderer("xplane-v2")))[0][0]
-    np.testing.assert_array_equal(again, b)
+    np.testing.assert_array_equal(v2.render(pb, np.random.default_rng(9)), b)
 
 
 def test_a_low_afternoon_sun_behind_casts_the_aircrafts_shadow_ahead_and_rain_wets_the_overcast():
