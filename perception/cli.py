@@ -29,7 +29,6 @@ import numpy as np
 from perception.errors import PerceptionError
 from perception.scenes import SCENES
 
-SCENE_CHOICES = SCENES
 ASSETS_HELP = "folder of the shipped models (default: the package's assets)"
 
 
@@ -455,7 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--condition", choices=["morning", "afternoon", "overcast", "night"], default="afternoon",
                    help="sequence: lighting condition")
     g.add_argument("--no-occluder", action="store_true", help="sequence: no aircraft part in view")
-    g.add_argument("--scene", choices=SCENE_CHOICES, default=None,
+    g.add_argument("--scene", choices=SCENES, default=None,
                    help="the renderer (default: the scene the shipped models were trained on)")
     g.set_defaults(func=cmd_generate)
 
@@ -499,7 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("side-by-side", help="real frames beside renders of their labelled poses", formatter_class=fmt)
     v.add_argument("--folder", required=True, help="a TaxiNet-format folder")
     v.add_argument("--frames", help="comma-separated frame indices (default: four spread over the folder)")
-    v.add_argument("--scene", choices=SCENE_CHOICES, default=None, help="the renderer (default: the shipped scene)")
+    v.add_argument("--scene", choices=SCENES, default=None, help="the renderer (default: the shipped scene)")
     v.add_argument("--seed", type=int, default=0, help="appearance seed of the renders")
     v.add_argument("--out", default="runs/side_by_side.png", help="the picture")
     v.set_defaults(func=cmd_side_by_side)

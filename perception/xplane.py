@@ -333,7 +333,7 @@ class XPlaneRenderer(RunwayRenderer):
         if cond == "overcast":
             light *= np.float32(0.95)
         rgb = albedo * light
-        if wx is not None:
+        if wx is not None and wx.shadows:
             rgb = rgb * self._shade(wx, poses, i, X, Y, ground, dist)[..., None]
         if night:  # the taxi light: a cone ahead of the aircraft
             ahead = (X - float(poses.s[i])) * math.cos(th) + (Y - float(poses.d[i])) * math.sin(th)
@@ -426,10 +426,7 @@ class XPlaneRenderer(RunwayRenderer):
             # the shadow of a part at height z lies z * cot(E) down-sun of it, in the aircraft's frame
             psi = wx.sun_azimuth - th
             ua, ub = math.cos(psi) / math.tan(wx.sun_elevation), math.sin(psi) / math.tan(wx.sun_elevation)
-            hit = np.zeros(near.shape, dtype=bool)
-            for a0, a1, b0, b1, z in _CARAVAN:
-                pa, pb = a - z * ua, b - z * ub
-                hit |= (pa >= a0) & (pa <= a1) & (pb >= b0) & (pb <= b1)
+            hit = _caravan_shadow(a, b, ua, ub)
             shade.ravel()[near[hit]] *= np.float32(1 - wx.sun_shadow)
         return shade
 
@@ -474,6 +471,17 @@ _CARAVAN = ((-0.6, 1.0, -7.95, 7.95, 2.9),
 _SHADOW_REACH = 45.0
 
 
+def _caravan_shadow(a: NDArray[np.floating[Any]], b: NDArray[np.floating[Any]], ua: float,
+                    ub: float) -> NDArray[np.bool_]:
+    """Which ground points ``(a, b)`` (the aircraft's frame) lie in the shadow of a :data:`_CARAVAN` part, the
+    sun casting ``(ua, ub)`` meters of shadow per meter of height."""
+    hit = np.zeros(np.shape(a), dtype=bool)
+    for a0, a1, b0, b1, z in _CARAVAN:
+        pa, pb = a - z * ua, b - z * ub
+        hit |= (pa >= a0) & (pa <= a1) & (pb >= b0) & (pb <= b1)
+    return hit
+
+
 @dataclass(frozen=True)
 class _Weather:
     """The draws of scene ``xplane-v2``'s weather for one image: X-Plane's afternoons and overcasts are
@@ -500,6 +508,11 @@ class _Weather:
     mirror: float = 0.0
     rain_vis: float = 1e9
     drops: tuple[tuple[float, float, float, float], ...] = ()  # (x, y, radius in px, brightness), each a drop
+
+    @property
+    def shadows(self) -> bool:
+        """Whether any light is taken from the ground (the sun's or the clouds' shadows)."""
+        return self.sun_shadow > 0 or self.cloud_shadow > 0
 
     @classmethod
     def draw(cls, rng: np.random.Generator, cond: str, cloud: int) -> _Weather:

@@ -13,7 +13,7 @@ from perception.dataset import read_folder, write_folder
 from perception.errors import DatasetError
 from perception.runway import Poses, RunwayRenderer
 from perception.scenes import SCENES, TAXINET_D_SIGN, default_scene, make_renderer, scene_of_card
-from perception.xplane import _CARAVAN, _SHADOW_REACH, XPlaneCamera, XPlaneRenderer, _Weather
+from perception.xplane import _SHADOW_REACH, XPlaneCamera, XPlaneRenderer, _caravan_shadow, _Weather
 
 R = XPlaneRenderer()
 
@@ -152,9 +152,6 @@ def test_the_aircrafts_shadow_stays_within_the_reach_the_renderer_looks_at():
     a, b = np.mgrid[-80:80:0.25, -80:80:0.25]
     cot = 1 / math.tan(math.radians(6.0))
     for psi in np.radians(np.linspace(-70, 70, 29)):  # the sun's +-45 deg and the aircraft's +-25 deg heading
-        hit = np.zeros(a.shape, dtype=bool)
-        for a0, a1, b0, b1, z in _CARAVAN:
-            pa, pb = a - z * cot * math.cos(psi), b - z * cot * math.sin(psi)
-            hit |= (pa >= a0) & (pa <= a1) & (pb >= b0) & (pb <= b1)
+        hit = _caravan_shadow(a, b, cot * math.cos(psi), cot * math.sin(psi))
         assert hit.any()
         assert np.hypot(a[hit], b[hit] + 2.47).max() < _SHADOW_REACH - 5
