@@ -236,7 +236,15 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
         if pred is None:
             from perception.predictor import Predictor
 
-            pred = await asyncio.to_thread(Predictor.load, "fast", assets=settings.assets, threads=settings.threads)
+            pred = await asyncio.to_thread(Predictor.load, "fast", assets=settings.assets, threads=settings.threads,
+                                           engine=settings.quant_engine)
+        from perception.engines import QUANT_ENGINE
+
+        engine = getattr(pred, "engine", None)
+        if engine is not None and engine != QUANT_ENGINE:
+            log.warning("the fast tier runs with the %s quantized engine: the model card's figures and the "
+                        "selector's table were measured with %s, whose answers differ from these in the last digits",
+                        engine, QUANT_ENGINE)
         await asyncio.to_thread(pred.warmup)
         cal = calibration or Calibration.load(settings.calibration or (settings.assets or ASSETS)
                                               / "selector_calibration.json")
@@ -320,6 +328,7 @@ def create_app(settings: EdgeSettings, *, fast: Any = None, cloud_client: CloudC
         policies from them: the telemetry that says so too may be on the admin port)."""
         svc = service()
         return {"status": "ready", "model": getattr(svc.fast, "identity", None) or "fast",
+                "quant_engine": getattr(svc.fast, "engine", None),
                 "cloud": svc.breaker.state(time.monotonic()),
                 "c_slow_s": svc.c_slow() if svc.tracker.reachable else None,
                 "estimators": svc.estimators()}

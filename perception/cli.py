@@ -26,6 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from perception.engines import ENGINES, QUANT_ENGINE
 from perception.errors import PerceptionError
 from perception.scenes import SCENES
 
@@ -119,16 +120,17 @@ def _errors(y: np.ndarray, y_true: np.ndarray, cond: np.ndarray) -> dict[str, di
     return per
 
 
-def evaluate_models(assets: Path, n: int, seed: int, threads: int) -> dict[str, Any]:
-    """Both tiers on the first ``n`` test images: MSE (normalized), RMSE in m and deg, per condition."""
+def evaluate_models(assets: Path, n: int, seed: int, threads: int, engine: str = "auto") -> dict[str, Any]:
+    """Both tiers on the first ``n`` test images: MSE (normalized), RMSE in m and deg, per condition; the fast
+    tier under the quantized engine ``engine``."""
     from perception.predictor import Predictor
     from perception.selector_calibration import paired_outputs
 
-    fast = Predictor.load("fast", assets=assets, threads=threads)
+    fast = Predictor.load("fast", assets=assets, threads=threads, engine=engine)
     slow = Predictor.load("slow", assets=assets, threads=threads)
     pairs = paired_outputs(fast, slow, "test", 0, n, seed=seed)
     y_true, cond = pairs["y_true"], np.asarray(pairs["condition"]).astype(str)
-    out: dict[str, Any] = {"n": n, "split": "test", "seed": seed, "models": {
+    out: dict[str, Any] = {"n": n, "split": "test", "seed": seed, "fast_engine": fast.engine, "models": {
         "slow": _errors(pairs["y_slow"], y_true, cond), "fast": _errors(pairs["y_fast"], y_true, cond)}}
     trivial = y_true - y_true.mean(axis=0)
     out["trivial_mse_normalized"] = float(np.mean(np.square(trivial).sum(axis=1)))
@@ -153,9 +155,10 @@ def folder_errors(d: np.ndarray, th: np.ndarray, d_true: np.ndarray, th_true: np
             "sign_right": int((np.sign(d[big]) == np.sign(d_true[big])).sum()), "sign_frames": int(big.sum())}
 
 
-def evaluate_folder(folder: Path, assets: Path, threads: int, batch: int = 16) -> dict[str, Any]:
+def evaluate_folder(folder: Path, assets: Path, threads: int, batch: int = 16, engine: str = "auto") -> dict[str, Any]:
     """Both tiers on every frame of a TaxiNet-format folder (ours or the NASA ULI dataset's), against a
-    constant-zero prediction, overall and per condition (from the folder's period_of_day and cloud_type)."""
+    constant-zero prediction, overall and per condition (from the folder's period_of_day and cloud_type); the
+    fast tier under the quantized engine ``engine``."""
     from perception.dataset import read_folder
     from perception.predictor import Predictor
     from perception.scenes import TAXINET_D_SIGN, scene_of_card
@@ -167,8 +170,10 @@ def evaluate_folder(folder: Path, assets: Path, threads: int, batch: int = 16) -
         raise PerceptionError(f"{folder}/labels.csv lists no frames")
     preds: dict[str, list[tuple[float, float]]] = {"slow": [], "fast": []}
     kinds: tuple[Literal["slow", "fast"], ...] = ("slow", "fast")
+    engines: dict[str, str | None] = {}
     for kind in kinds:
-        model = Predictor.load(kind, assets=assets, threads=threads)
+        model = Predictor.load(kind, assets=assets, threads=threads, engine=engine)
+        engines[kind] = model.engine
         for k0 in range(0, len(tf), batch):
             images = [tf.read_image(k) for k in range(k0, min(k0 + batch, len(tf)))]
             preds[kind] += [(sign * p.d_m, p.theta_deg) for p in model.predict(images)]
@@ -176,6 +181,7 @@ def evaluate_folder(folder: Path, assets: Path, threads: int, batch: int = 16) -
     groups = {"all": np.ones(len(tf), dtype=bool)} | {c: cond == c for c in sorted(set(cond.tolist()))}
     out: dict[str, Any] = {"folder": str(folder), "n": len(tf), "sign_min_d_m": SIGN_MIN_D_M, "models": {}}
     out["scene"], out["d_sign_to_taxinet"] = scene, sign
+    out["fast_engine"] = engines["fast"]
     for name, rows in [*preds.items(), ("zero", [(0.0, 0.0)] * len(tf))]:
         y = np.asarray(rows, dtype=float)
         out["models"][name] = {g: folder_errors(y[m, 0], y[m, 1], tf.d[m], tf.theta[m]) for g, m in groups.items()}
@@ -204,14 +210,30 @@ def print_folder(res: dict[str, Any]) -> None:
           "('zero' predicts d = 0, theta = 0 on every frame)")
 
 
+def _engine_line(engine: str | None) -> str:
+    note = ("" if engine == QUANT_ENGINE
+            else f" (the model card's figures and the selector's table are {QUANT_ENGINE}'s)")
+    return f"the fast tier runs with the {engine} quantized engine{note}"
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from perception.engines import quant_engine
+
+    engine = quant_engine(args.engine)
+    if args.record and args.folder:
+        raise PerceptionError("--record stores the test split's figures; it does not apply to --folder")
+    if args.record and engine != QUANT_ENGINE:
+        raise PerceptionError(f"--record: the model card holds the {QUANT_ENGINE} engine's figures, and the fast tier "
+                              f"would run with {engine} (leave --record out; --json keeps the figures)")
     if args.folder:
-        res = evaluate_folder(Path(args.folder), _assets(args.assets), args.threads)
+        res = evaluate_folder(Path(args.folder), _assets(args.assets), args.threads, engine=engine)
         print_folder(res)
+        print(_engine_line(res["fast_engine"]))
         _write_json(res, args.json)
         return 0
-    res = evaluate_models(_assets(args.assets), args.n, args.seed, args.threads)
-    print(f"test split, first {res['n']} images (predicting the mean: MSE {res['trivial_mse_normalized']:.4f})")
+    res = evaluate_models(_assets(args.assets), args.n, args.seed, args.threads, engine=engine)
+    print(f"test split, first {res['n']} images (predicting the mean: MSE {res['trivial_mse_normalized']:.4f}); "
+          + _engine_line(res["fast_engine"]))
     print(f"{'model':<6} {'condition':<10} {'n':>6} {'MSE (norm.)':>12} {'RMSE d (m)':>11} {'RMSE theta (deg)':>17}")
     for kind, per in res["models"].items():
         for cond, r in per.items():
@@ -227,26 +249,43 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 # -- bench -------------------------------------------------------------------------------------------------
 
-def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0) -> dict[str, Any]:
+def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0,
+                 engines: Sequence[str] = ("auto",)) -> dict[str, Any]:
     """The two tiers side by side in one process with the same threads: batch-1 latency of the model (every
-    head included; the fast tier also with its mirror pass, the two views as one batch of 2), batch-8
-    throughput."""
+    head included; the fast tier also with its mirror pass, the two views as one batch of two), batch-8
+    throughput. The fast tier runs under each quantized engine of ``engines`` (the first is ``fast``, the
+    others ``fast@ENGINE``, each with its answers' largest difference from the first's on the same frames)."""
     import torch
 
     from perception.dataset import generate
+    from perception.engines import quant_engine
     from perception.predictor import Predictor
+    from perception.runway import D_NORM, THETA_NORM
 
+    names = list(dict.fromkeys(quant_engine(e) for e in engines))  # each engine once, "auto" resolved
+    if not names:
+        raise ValueError("no quantized engine to bench")
     torch.set_num_threads(threads)
     images, _ = generate("test", 16, seed=seed)
-    preds = {k: Predictor.load(k, assets=assets) for k in ("slow", "fast")}
+    preds = {"slow": Predictor.load("slow", assets=assets)}
+    for i, e in enumerate(names):
+        preds["fast" if i == 0 else f"fast@{e}"] = Predictor.load("fast", assets=assets, engine=e)
+    fast_keys = [k for k in preds if k != "slow"]
     xs = {k: p.preprocessor.batch(images) for k, p in preds.items()}
-    cases = {"slow": (preds["slow"], xs["slow"][:1]), "fast": (preds["fast"], xs["fast"][:1])}
+    cases = {k: (p, xs[k][:1]) for k, p in preds.items()}
     views = preds["fast"].views
     if views == 1:  # a fast tier that sees one view: what a mirror pass (a batch of two) would add
         cases["fast+mirror"] = (preds["fast"], np.ascontiguousarray(
             np.concatenate([xs["fast"][:1], xs["fast"][:1, :, :, ::-1]])))
-    res: dict[str, Any] = {"threads": threads, "repeats": repeats, "fast_views": views,
-                           "input": {k: list(x.shape[1:]) for k, x in xs.items()}, "models": {}}
+    res: dict[str, Any] = {"threads": threads, "repeats": repeats, "fast_views": views, "engines": names,
+                           "input": {k: list(xs[k].shape[1:]) for k in ("slow", "fast")}, "models": {}}
+    ref = preds["fast"].infer_tensor(xs["fast"])
+    res["engine_differences"] = {}
+    for k in fast_keys[1:]:
+        diff = np.abs(preds[k].infer_tensor(xs[k]) - ref)
+        res["engine_differences"][k] = {"frames": len(images), "max_d_m": float(diff[:, 0].max() * D_NORM),
+                                        "max_theta_deg": float(diff[:, 1].max() * THETA_NORM),
+                                        "max_score": float(diff[:, 2:].max()) if diff.shape[1] > 2 else 0.0}
     for p, x in cases.values():
         for _ in range(5):
             p.infer_tensor(x)
@@ -281,6 +320,9 @@ def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0) -> dic
             res["models"][k]["batch8_images_per_s"] = float(np.median(thr[k]))
     slow, fast = res["models"]["slow"], res["models"]["fast"]
     res["fast_over_slow_latency"] = fast["batch1_latency_ms_p50"] / slow["batch1_latency_ms_p50"]
+    for k in fast_keys[1:]:
+        row = res["models"][k]
+        row["over_slow_latency"] = row["batch1_latency_ms_p50"] / slow["batch1_latency_ms_p50"]
     if "fast+mirror" in res["models"]:
         res["fast_mirror_over_slow_latency"] = (res["models"]["fast+mirror"]["batch1_latency_ms_p50"]
                                                 / slow["batch1_latency_ms_p50"])
@@ -302,18 +344,35 @@ def bench_renderer(n: int) -> dict[str, Any]:
     return {"scene": r.scene, "images": n, "size": [c.width, c.height_px], "seconds": dt, "images_per_s": n / dt}
 
 
+def _engines(text: str) -> list[str]:
+    """``--engines``: each named engine resolved (and checked) before any work starts."""
+    from perception.engines import quant_engine
+
+    names = [quant_engine(e.strip()) for e in text.split(",") if e.strip()]
+    if not names:
+        raise PerceptionError("--engines names no engine")
+    return names
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    engines = _engines(args.engines)
     rend = bench_renderer(args.render_n)
     print(f"renderer ({rend['scene']}): {rend['images_per_s']:.0f} images/s at {rend['size'][0]}x{rend['size'][1]} "
           f"on one core ({rend['images']} images)")
-    res = bench_models(_assets(args.assets), args.threads, args.repeats)
+    res = bench_models(_assets(args.assets), args.threads, args.repeats, engines=engines)
     res["renderer"] = rend
     print(f"models ({', '.join(f'{k} {v[1]}x{v[2]}' for k, v in res['input'].items())}), {res['threads']} threads, "
-          f"{res['repeats']} calls each, in alternating blocks of 10:")
-    print(f"{'model':<12} {'batch-1 p50 (ms)':>17} {'p90 (ms)':>9} {'batch-8 (img/s)':>16}")
+          f"{res['repeats']} calls each, in alternating blocks of 10; the fast tier's quantized engine: "
+          f"{res['engines'][0]}")
+    print(f"{'model':<14} {'batch-1 p50 (ms)':>17} {'p90 (ms)':>9} {'batch-8 (img/s)':>16}")
     for k, m in res["models"].items():
         b8 = f"{m['batch8_images_per_s']:>16.1f}" if "batch8_images_per_s" in m else f"{'':>16}"
-        print(f"{k:<12} {m['batch1_latency_ms_p50']:>17.2f} {m['batch1_latency_ms_p90']:>9.2f} {b8}")
+        print(f"{k:<14} {m['batch1_latency_ms_p50']:>17.2f} {m['batch1_latency_ms_p90']:>9.2f} {b8}")
+    for k, d in res["engine_differences"].items():
+        print(f"{k}: latency x{res['models'][k]['over_slow_latency']:.2f} of the slow model's; its answers differ "
+              f"from {res['engines'][0]}'s by up to {d['max_d_m']:.3f} m, {d['max_theta_deg']:.3f} deg, score "
+              f"{d['max_score']:.4f} ({d['frames']} frames; the model card and the selector's table are "
+              f"{QUANT_ENGINE}'s)")
     views = ("its two views (the frame and its mirror image, one batch of two) and both heads included"
              if res["fast_views"] == 2 else
              f"one view; with a mirror pass x{res.get('fast_mirror_over_slow_latency', float('nan')):.2f}")
@@ -471,6 +530,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--n", type=int, default=2000, help="test images")
     e.add_argument("--seed", type=int, default=0, help="dataset seed")
     e.add_argument("--threads", type=int, default=2, help="torch threads")
+    e.add_argument("--engine", default="auto", choices=("auto", *ENGINES),
+                   help=f"the quantized engine the fast tier runs with (auto: {QUANT_ENGINE}, the model card's, "
+                        "where torch has it)")
     e.add_argument("--json", help="write the figures to this file")
     e.add_argument("--record", action="store_true", help="also store them in the model card")
     e.set_defaults(func=cmd_evaluate)
@@ -480,6 +542,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--threads", type=int, default=2, help="torch threads (the same for both models)")
     b.add_argument("--repeats", type=int, default=100, help="timed batch-1 calls per model (in blocks of 10)")
     b.add_argument("--render-n", type=int, default=256, help="images for the renderer benchmark")
+    b.add_argument("--engines", default="auto",
+                   help=f"comma-separated quantized engines to time the fast tier under, side by side "
+                        f"(auto, {', '.join(ENGINES)}; auto: {QUANT_ENGINE} where torch has it); the first is "
+                        "the one compared with the slow model")
     b.add_argument("--json", help="write the figures to this file")
     b.add_argument("--record", action="store_true", help="also store them in the model card")
     b.set_defaults(func=cmd_bench)

@@ -27,7 +27,9 @@ from torch import nn
 from torch.ao.quantization import DeQuantStub, QuantStub
 from torchvision.models import quantization as tvq
 
+from perception.engines import QUANT_ENGINE, quant_engine
 from perception.errors import ArtifactError
+from perception.models import quantization_warnings_filtered
 
 __all__ = [
     "FAST_TIER_OUTPUTS",
@@ -42,7 +44,6 @@ __all__ = [
 FAST_TIER_OUTPUTS = ("d", "theta", "gap_score")
 #: The name under which the selector sees the gap head's score.
 GAP_SCORE = "gap_head"
-QUANT_ENGINE = "x86"
 
 
 class FastTierNet(nn.Module):
@@ -58,8 +59,6 @@ class FastTierNet(nn.Module):
         if views not in (1, 2):
             raise ValueError("views must be 1 or 2")
         self.views = views
-        from perception.models import quantization_warnings_filtered
-
         with quantization_warnings_filtered():
             base = tvq.resnet18(weights=None, quantize=False, num_classes=2)
         self.quant = QuantStub()
@@ -114,11 +113,10 @@ class FastTierNet(nn.Module):
                 block.fuse_model(is_qat)
 
 
-def prepare_qat(model: FastTierNet) -> FastTierNet:
-    """Fuse conv+bn+relu and insert fake quantization in the trunk (heads stay float); in place."""
-    from perception.models import quantization_warnings_filtered
-
-    torch.backends.quantized.engine = QUANT_ENGINE
+def prepare_qat(model: FastTierNet, engine: str = QUANT_ENGINE) -> FastTierNet:
+    """Fuse conv+bn+relu and insert fake quantization in the trunk (heads stay float); in place. The scheme
+    is :data:`~perception.models.QUANT_ENGINE`'s; ``engine`` is the one the weights will be packed for."""
+    torch.backends.quantized.engine = engine
     model.train()
     with quantization_warnings_filtered():
         model.fuse_model(is_qat=True)
@@ -132,8 +130,6 @@ def prepare_qat(model: FastTierNet) -> FastTierNet:
 
 def convert_fast_tier(model: FastTierNet) -> FastTierNet:
     """The int8 model from a QAT-prepared one (in eval mode); in place."""
-    from perception.models import quantization_warnings_filtered
-
     torch.backends.quantized.engine = QUANT_ENGINE
     model.eval()
     with quantization_warnings_filtered():
@@ -141,23 +137,22 @@ def convert_fast_tier(model: FastTierNet) -> FastTierNet:
     return model
 
 
-def _empty_int8(hidden: int, views: int) -> FastTierNet:
-    """The int8 structure with unfilled parameters, ready for a saved state dict."""
-    from perception.models import quantization_warnings_filtered
-
-    m = prepare_qat(FastTierNet(hidden, views))
+def _empty_int8(hidden: int, views: int, engine: str = QUANT_ENGINE) -> FastTierNet:
+    """The int8 structure with unfilled parameters, ready for a saved state dict packed for ``engine``."""
+    m = prepare_qat(FastTierNet(hidden, views), engine)
     m.eval()
     with quantization_warnings_filtered(uncalibrated=True):
         torch.ao.quantization.convert(m, inplace=True)
     return m
 
 
-def load_fast_tier(path: str | Path, *, hidden: int = 128, views: int = 1) -> FastTierNet:
-    """The shipped int8 fast tier from its state dict (the structure is rebuilt, then filled)."""
-    from perception.models import _load_state, quantization_warnings_filtered
+def load_fast_tier(path: str | Path, *, hidden: int = 128, views: int = 1, engine: str = "auto") -> FastTierNet:
+    """The shipped int8 fast tier from its state dict (the structure is rebuilt, then filled), packed for
+    :func:`~perception.models.quant_engine` ``(engine)``, which becomes the process's quantized engine."""
+    from perception.models import _load_state
 
     state: dict[str, Any] = _load_state(path)
-    m = _empty_int8(hidden, views)
+    m = _empty_int8(hidden, views, quant_engine(engine))
     try:
         with quantization_warnings_filtered():
             m.load_state_dict(state)

@@ -8,6 +8,7 @@
   before it had a network of its own (:mod:`perception.fast_tier`): its error is input-independent
   quantization noise, which ``edgecloud-perception gap-analysis --fast ptq`` shows.
 * :class:`ModelCard` reads ``model_card.json``: which weights, preprocessing and outputs each tier has.
+* An int8 model runs with the quantized engine that :func:`perception.engines.quant_engine` names.
 
 ``torch.ao.quantization`` still works in this torch but warns that it is deprecated in favour of torchao;
 :func:`quantization_warnings_filtered` silences exactly those warnings around the calls that raise them.
@@ -32,15 +33,19 @@ from numpy.typing import NDArray
 from torch import nn
 from torchvision.models import quantization as tvq
 
+from perception.engines import ENGINES, QUANT_ENGINE, quant_engine
 from perception.errors import ArtifactError
 
 __all__ = [
     "ASSETS",
     "ModelCard",
+    "ENGINES",
+    "QUANT_ENGINE",
     "build_ptq_twin",
     "build_slow",
     "load_fast",
     "load_slow",
+    "quant_engine",
     "quantization_warnings_filtered",
     "weights_identity",
 ]
@@ -49,7 +54,6 @@ ASSETS = Path(__file__).parent / "assets"
 SLOW_WEIGHTS = ASSETS / "resnet18_taxinet_fp32.pt"
 MODEL_CARD = ASSETS / "model_card.json"
 NUM_OUTPUTS = 2
-QUANT_ENGINE = "x86"
 
 
 # The deprecation notices that eager-mode quantization raises in this torch, matched by message.
@@ -94,8 +98,9 @@ def _quantizable(state_dict: dict[str, torch.Tensor]) -> nn.Module:
     return m
 
 
-def _prepare(m: nn.Module) -> nn.Module:
-    torch.backends.quantized.engine = QUANT_ENGINE
+def _prepare(m: nn.Module, engine: str = QUANT_ENGINE) -> nn.Module:
+    """Observers for :data:`QUANT_ENGINE`'s scheme; the weights will be packed for ``engine``."""
+    torch.backends.quantized.engine = engine
     with quantization_warnings_filtered():
         m.qconfig = torch.ao.quantization.get_default_qconfig(QUANT_ENGINE)
         torch.ao.quantization.prepare(m, inplace=True)
@@ -121,10 +126,11 @@ def load_slow(path: str | Path = SLOW_WEIGHTS) -> nn.Module:
     return m.eval()
 
 
-def load_fast(path: str | Path) -> nn.Module:
-    """The int8 model from a saved quantized state dict (the structure is rebuilt, then filled)."""
+def load_fast(path: str | Path, *, engine: str = "auto") -> nn.Module:
+    """The int8 model from a saved quantized state dict (the structure is rebuilt, then filled), packed for
+    :func:`quant_engine` ``(engine)``, which becomes the process's quantized engine."""
     state = _load_state(path)
-    m = _prepare(_quantizable(build_slow().state_dict()))
+    m = _prepare(_quantizable(build_slow().state_dict()), quant_engine(engine))
     with quantization_warnings_filtered(uncalibrated=True):
         torch.ao.quantization.convert(m, inplace=True)
         m.load_state_dict(state)

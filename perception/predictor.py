@@ -93,8 +93,10 @@ def trace_for_serving(model: nn.Module, example: torch.Tensor) -> torch.jit.Scri
         return torch.jit.freeze(torch.jit.trace(model.eval(), example))
 
 
-def load_model(kind: str, folder: Path, card: ModelCard) -> tuple[nn.Module, Preprocessor, tuple[str, ...], str]:
-    """The model of tier ``kind`` described by the card: module, preprocessing, score names, identity."""
+def load_model(kind: str, folder: Path, card: ModelCard, *,
+               engine: str = "auto") -> tuple[nn.Module, Preprocessor, tuple[str, ...], str]:
+    """The model of tier ``kind`` described by the card: module, preprocessing, score names, identity. An int8
+    model is packed for :func:`perception.models.quant_engine` ``(engine)``."""
     entry = card.model(kind)
     pre = Preprocessor.from_dict(entry["preprocess"])
     path = folder / str(entry["weights"])
@@ -104,9 +106,10 @@ def load_model(kind: str, folder: Path, card: ModelCard) -> tuple[nn.Module, Pre
     elif arch == "fast_tier":
         from perception.fast_tier import load_fast_tier
 
-        model = load_fast_tier(path, hidden=int(entry.get("hidden", 128)), views=int(entry.get("views", 1)))
+        model = load_fast_tier(path, hidden=int(entry.get("hidden", 128)), views=int(entry.get("views", 1)),
+                               engine=engine)
     elif arch == "ptq_twin":
-        model = load_fast(path)
+        model = load_fast(path, engine=engine)
     else:
         raise ArtifactError(f"unknown architecture {arch!r} for the {kind} model (resnet18, fast_tier or ptq_twin)")
     outputs = tuple(entry.get("outputs", ("d", "theta")))
@@ -127,7 +130,7 @@ class Predictor:
 
     def __init__(self, model: nn.Module, preprocessor: Preprocessor, kind: ModelKind, *, threads: int | None = None,
                  score_names: Sequence[str] = (), identity: str | None = None, clip: bool = True,
-                 trace: bool = False):
+                 trace: bool = False, engine: str | None = None):
         #: the module as built (attributes, submodules); ``model`` is what runs, traced when ``trace``
         self.eager = model.eval()
         example = torch.zeros(1, 3, preprocessor.height, preprocessor.width)
@@ -143,6 +146,9 @@ class Predictor:
         self.score_names = tuple(score_names)
         #: which weights these are (file name and hash), for checking a calibration against them
         self.identity = identity
+        #: the quantized engine an int8 model's weights are packed for (``None``: a float model); some int8
+        #: kernels follow the process's engine setting, so every forward runs with this one
+        self.engine = engine
         if threads is not None:
             torch.set_num_threads(threads)
         # Eager quantized modules are not re-entrant across threads; one forward at a time per model.
@@ -150,16 +156,20 @@ class Predictor:
 
     @classmethod
     def load(cls, kind: ModelKind, *, assets: str | Path | None = None, threads: int | None = None,
-             trace: bool = True) -> Predictor:
+             trace: bool = True, engine: str = "auto") -> Predictor:
         """The shipped model ``kind`` with the preprocessing recorded in its model card, traced for serving
-        (``trace=False`` keeps the eager module)."""
+        (``trace=False`` keeps the eager module); an int8 model runs with the quantized engine ``engine``
+        (:func:`perception.models.quant_engine`: ``auto`` is ``x86``, the card's, where torch has it)."""
         if kind not in ("fast", "slow"):
             raise ArtifactError(f"unknown model kind {kind!r} (fast or slow)")
         folder = Path(assets) if assets is not None else MODEL_CARD.parent
-        model, pre, scores, identity = load_model(kind, folder, ModelCard.load(folder / MODEL_CARD.name))
+        card = ModelCard.load(folder / MODEL_CARD.name)
+        model, pre, scores, identity = load_model(kind, folder, card, engine=engine)
         if threads is not None:
             torch.set_num_threads(threads)
-        return cls(model, pre, kind, score_names=scores, identity=identity, trace=trace)
+        int8 = card.model(kind)["architecture"] != "resnet18"
+        return cls(model, pre, kind, score_names=scores, identity=identity, trace=trace,
+                   engine=torch.backends.quantized.engine if int8 else None)
 
     def warmup(self, n: int = 3) -> None:
         x = np.zeros((self.preprocessor.height, self.preprocessor.width, 3), dtype=np.uint8)
@@ -170,6 +180,8 @@ class Predictor:
         """The raw model on a standardized batch ``(n, 3, H, W)``: ``(n, 2 + len(score_names))`` outputs, the
         normalized regression first."""
         with self._lock, torch.inference_mode():
+            if self.engine is not None and torch.backends.quantized.engine != self.engine:
+                torch.backends.quantized.engine = self.engine
             y = self.model(torch.from_numpy(x)).numpy()
         if self.clip:
             np.clip(y[:, :2], LABEL_BOX[0], LABEL_BOX[1], out=y[:, :2])

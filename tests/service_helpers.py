@@ -55,7 +55,7 @@ def fast_tier_predictor(seed: int = 1) -> Predictor:
     with torch.no_grad():
         m(torch.randn(8, 3, 36, 64))
     return Predictor(convert_fast_tier(m), Preprocessor(36, 64), "fast", score_names=("gap_head",),
-                     identity=FAST_TIER_ID)
+                     identity=FAST_TIER_ID, engine="x86")
 
 
 def scored_calibration(source: str = FAST_TIER_ID) -> Calibration:

@@ -153,7 +153,8 @@ async def test_the_selector_reads_the_fast_tiers_gap_score_and_says_so():
             assert d["score"] == "score:gap_head" and d["score_value"] == pytest.approx(s)
             assert d["loss_gap"] == pytest.approx(cal.table.estimate([0, 0], scores={"gap_head": s}))
             assert f"from score:gap_head = {s:.4g}" in d["reason"]
-            assert (await c.get("/readyz")).json()["model"] == "fast_tier_int8.pt@sha256:test0000test0000"
+            ready = (await c.get("/readyz")).json()
+            assert ready["model"] == "fast_tier_int8.pt@sha256:test0000test0000" and ready["quant_engine"] == "x86"
             # a target share instead of lambda: all or nothing at the ends, and recorded
             for share, model in ((1.0, "slow"), (0.0, "fast")):
                 j = (await c.post(f"/v1/infer?target_share={share}", content=png(), headers=PNG)).json()

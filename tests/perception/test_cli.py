@@ -28,6 +28,29 @@ def test_errors_exit_2_with_a_message(tmp_path, capsys):
     assert "leaves the runway" in capsys.readouterr().err
     assert main(["evaluate", "--assets", str(tmp_path / "empty")]) == 2
     assert "not found" in capsys.readouterr().err
+    assert main(["evaluate", "--engine", "onednn", "--record"]) == 2  # refused before any work
+    assert "the model card holds the x86 engine's figures" in capsys.readouterr().err
+    assert main(["bench", "--engines", "x86,tpu"]) == 2
+    err = capsys.readouterr()
+    assert "unknown quantized engine 'tpu'" in err.err and "renderer" not in err.out
+
+
+@pytest.mark.model
+def test_bench_times_the_fast_tier_under_each_engine_beside_the_slow_model(tmp_path, capsys):
+    import torch
+
+    out = tmp_path / "bench.json"
+    try:
+        assert main(["bench", "--engines", "auto,fbgemm", "--repeats", "10", "--render-n", "4",
+                     "--json", str(out)]) == 0
+    finally:
+        torch.backends.quantized.engine = "x86"
+    res = json.loads(out.read_text())
+    assert res["engines"] == ["x86", "fbgemm"] and set(res["models"]) == {"slow", "fast", "fast@fbgemm"}
+    assert res["engine_differences"]["fast@fbgemm"]["max_theta_deg"] == 0.0  # x86 runs these on fbgemm
+    assert 0 < res["fast_over_slow_latency"] and 0 < res["models"]["fast@fbgemm"]["over_slow_latency"]
+    text = capsys.readouterr().out
+    assert "the fast tier's quantized engine: x86" in text and "fast@fbgemm: latency x" in text
 
 
 @pytest.mark.model

@@ -162,3 +162,46 @@ def test_answers_are_clipped_to_the_label_box(tiers):
     for p in tiers:
         y, _ = p.outputs(p.preprocessor.batch(noise))
         assert (np.abs(y[:, 0]) <= 1.0).all() and (np.abs(y[:, 1]) <= 25 / 30 + 1e-9).all()
+
+
+@pytest.fixture
+def engine_restored():
+    before = torch.backends.quantized.engine
+    yield
+    torch.backends.quantized.engine = before
+
+
+def test_auto_takes_x86_where_torch_has_it_and_the_next_engine_where_it_does_not(monkeypatch, engine_restored):
+    from perception.engines import quant_engine
+    from perception.errors import ArtifactError
+
+    assert quant_engine("auto") == "x86" and quant_engine("onednn") == "onednn"
+    with pytest.raises(ArtifactError, match="unknown quantized engine 'tpu'"):
+        quant_engine("tpu")
+    # an aarch64 build of torch: no x86 or fbgemm engine
+    monkeypatch.setattr(type(torch.backends.quantized), "supported_engines",
+                        property(lambda self: ["qnnpack", "none"]))
+    assert quant_engine("auto") == "qnnpack"
+    with pytest.raises(ArtifactError, match="no 'x86' quantized engine .*qnnpack"):
+        quant_engine("x86")
+    monkeypatch.setattr(type(torch.backends.quantized), "supported_engines", property(lambda self: ["none"]))
+    with pytest.raises(ArtifactError, match="no quantized engine"):
+        quant_engine("auto")
+
+
+def test_the_fast_tier_runs_under_each_engine_with_nearly_the_card_engines_answers(tiers, engine_restored):
+    """Each engine's kernels round in their own way: the answers agree to within a few thousandths of the label
+    range, and a predictor keeps its own engine however the process's setting moves between calls."""
+    x86 = tiers[0]
+    assert x86.engine == "x86" and tiers[1].engine is None
+    x = x86.preprocessor.batch(generate("test", 16, seed=3)[0])
+    ref = x86.infer_tensor(x)
+    for engine in [e for e in ("fbgemm", "onednn", "qnnpack") if e in torch.backends.quantized.supported_engines]:
+        other = Predictor.load("fast", engine=engine)
+        assert other.engine == engine and torch.backends.quantized.engine == engine
+        y = other.infer_tensor(x)
+        assert np.abs(y[:, :2] - ref[:, :2]).max() < 0.05  # normalized: 0.5 m, 1.5 deg
+        if engine == "fbgemm":  # x86 dispatches these convolutions to fbgemm
+            np.testing.assert_array_equal(y, ref)
+        np.testing.assert_array_equal(x86.infer_tensor(x), ref)  # back under x86 for x86's predictor
+        assert torch.backends.quantized.engine == "x86"
