@@ -11,3 +11,15 @@ def first_scene(monkeypatch):
     from perception.scenes import ENV
 
     monkeypatch.setenv(ENV, "taxinet-v1")
+
+
+@pytest.fixture
+def x86_twin():
+    """The engine whose kernels torch's ``x86`` engine packs the int8 convolutions for on this CPU (its
+    dispatch rule): onednn's on Linux where the CPU has AVX-512 VNNI, fbgemm's elsewhere. Under that engine the
+    fast tier's answers are x86's to the bit."""
+    import sys
+
+    import torch
+
+    return "onednn" if sys.platform == "linux" and torch.cpu._is_vnni_supported() else "fbgemm"

@@ -36,21 +36,22 @@ def test_errors_exit_2_with_a_message(tmp_path, capsys):
 
 
 @pytest.mark.model
-def test_bench_times_the_fast_tier_under_each_engine_beside_the_slow_model(tmp_path, capsys):
+def test_bench_times_the_fast_tier_under_each_engine_beside_the_slow_model(tmp_path, capsys, x86_twin):
     import torch
 
     out = tmp_path / "bench.json"
     try:
-        assert main(["bench", "--engines", "auto,fbgemm", "--repeats", "10", "--render-n", "4",
+        assert main(["bench", "--engines", f"auto,{x86_twin}", "--repeats", "10", "--render-n", "4",
                      "--json", str(out)]) == 0
     finally:
         torch.backends.quantized.engine = "x86"
     res = json.loads(out.read_text())
-    assert res["engines"] == ["x86", "fbgemm"] and set(res["models"]) == {"slow", "fast", "fast@fbgemm"}
-    assert res["engine_differences"]["fast@fbgemm"]["max_theta_deg"] == 0.0  # x86 runs these on fbgemm
-    assert 0 < res["fast_over_slow_latency"] and 0 < res["models"]["fast@fbgemm"]["over_slow_latency"]
+    twin = f"fast@{x86_twin}"
+    assert res["engines"] == ["x86", x86_twin] and set(res["models"]) == {"slow", "fast", twin}
+    assert res["engine_differences"][twin]["max_theta_deg"] == 0.0  # x86 runs these convolutions on it
+    assert 0 < res["fast_over_slow_latency"] and 0 < res["models"][twin]["over_slow_latency"]
     text = capsys.readouterr().out
-    assert "the fast tier's quantized engine: x86" in text and "fast@fbgemm: latency x" in text
+    assert "the fast tier's quantized engine: x86" in text and f"{twin}: latency x" in text
 
 
 @pytest.mark.model

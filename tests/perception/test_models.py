@@ -189,7 +189,7 @@ def test_auto_takes_x86_where_torch_has_it_and_the_next_engine_where_it_does_not
         quant_engine("auto")
 
 
-def test_the_fast_tier_runs_under_each_engine_with_nearly_the_card_engines_answers(tiers, engine_restored):
+def test_the_fast_tier_runs_under_each_engine_with_nearly_the_card_engines_answers(tiers, engine_restored, x86_twin):
     """Each engine's kernels round in their own way: the answers agree to within a few thousandths of the label
     range, and a predictor keeps its own engine however the process's setting moves between calls."""
     x86 = tiers[0]
@@ -201,7 +201,7 @@ def test_the_fast_tier_runs_under_each_engine_with_nearly_the_card_engines_answe
         assert other.engine == engine and torch.backends.quantized.engine == engine
         y = other.infer_tensor(x)
         assert np.abs(y[:, :2] - ref[:, :2]).max() < 0.05  # normalized: 0.5 m, 1.5 deg
-        if engine == "fbgemm":  # x86 dispatches these convolutions to fbgemm
+        if engine == x86_twin:  # the kernels x86 itself runs these convolutions on, on this CPU
             np.testing.assert_array_equal(y, ref)
         np.testing.assert_array_equal(x86.infer_tensor(x), ref)  # back under x86 for x86's predictor
         assert torch.backends.quantized.engine == "x86"
