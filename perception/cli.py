@@ -26,7 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from perception.engines import ENGINES, QUANT_ENGINE
+from perception.engines import ENGINES, QUANT_ENGINE, quant_engine
 from perception.errors import PerceptionError
 from perception.scenes import SCENES
 
@@ -170,10 +170,11 @@ def evaluate_folder(folder: Path, assets: Path, threads: int, batch: int = 16, e
         raise PerceptionError(f"{folder}/labels.csv lists no frames")
     preds: dict[str, list[tuple[float, float]]] = {"slow": [], "fast": []}
     kinds: tuple[Literal["slow", "fast"], ...] = ("slow", "fast")
-    engines: dict[str, str | None] = {}
+    fast_engine: str | None = None
     for kind in kinds:
         model = Predictor.load(kind, assets=assets, threads=threads, engine=engine)
-        engines[kind] = model.engine
+        if kind == "fast":
+            fast_engine = model.engine
         for k0 in range(0, len(tf), batch):
             images = [tf.read_image(k) for k in range(k0, min(k0 + batch, len(tf)))]
             preds[kind] += [(sign * p.d_m, p.theta_deg) for p in model.predict(images)]
@@ -181,7 +182,7 @@ def evaluate_folder(folder: Path, assets: Path, threads: int, batch: int = 16, e
     groups = {"all": np.ones(len(tf), dtype=bool)} | {c: cond == c for c in sorted(set(cond.tolist()))}
     out: dict[str, Any] = {"folder": str(folder), "n": len(tf), "sign_min_d_m": SIGN_MIN_D_M, "models": {}}
     out["scene"], out["d_sign_to_taxinet"] = scene, sign
-    out["fast_engine"] = engines["fast"]
+    out["fast_engine"] = fast_engine
     for name, rows in [*preds.items(), ("zero", [(0.0, 0.0)] * len(tf))]:
         y = np.asarray(rows, dtype=float)
         out["models"][name] = {g: folder_errors(y[m, 0], y[m, 1], tf.d[m], tf.theta[m]) for g, m in groups.items()}
@@ -217,8 +218,6 @@ def _engine_line(engine: str | None) -> str:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from perception.engines import quant_engine
-
     engine = quant_engine(args.engine)
     if args.record and args.folder:
         raise PerceptionError("--record stores the test split's figures; it does not apply to --folder")
@@ -258,7 +257,6 @@ def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0,
     import torch
 
     from perception.dataset import generate
-    from perception.engines import quant_engine
     from perception.predictor import Predictor
     from perception.runway import D_NORM, THETA_NORM
 
@@ -346,8 +344,6 @@ def bench_renderer(n: int) -> dict[str, Any]:
 
 def _engines(text: str) -> list[str]:
     """``--engines``: each named engine resolved (and checked) before any work starts."""
-    from perception.engines import quant_engine
-
     names = [quant_engine(e.strip()) for e in text.split(",") if e.strip()]
     if not names:
         raise PerceptionError("--engines names no engine")

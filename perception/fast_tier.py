@@ -115,7 +115,7 @@ class FastTierNet(nn.Module):
 
 def prepare_qat(model: FastTierNet, engine: str = QUANT_ENGINE) -> FastTierNet:
     """Fuse conv+bn+relu and insert fake quantization in the trunk (heads stay float); in place. The scheme
-    is :data:`~perception.models.QUANT_ENGINE`'s; ``engine`` is the one the weights will be packed for."""
+    is :data:`~perception.engines.QUANT_ENGINE`'s; ``engine`` is the one the weights will be packed for."""
     torch.backends.quantized.engine = engine
     model.train()
     with quantization_warnings_filtered():
@@ -148,7 +148,7 @@ def _empty_int8(hidden: int, views: int, engine: str = QUANT_ENGINE) -> FastTier
 
 def load_fast_tier(path: str | Path, *, hidden: int = 128, views: int = 1, engine: str = "auto") -> FastTierNet:
     """The shipped int8 fast tier from its state dict (the structure is rebuilt, then filled), packed for
-    :func:`~perception.models.quant_engine` ``(engine)``, which becomes the process's quantized engine."""
+    :func:`~perception.engines.quant_engine` ``(engine)``, which becomes the process's quantized engine."""
     from perception.models import _load_state
 
     state: dict[str, Any] = _load_state(path)

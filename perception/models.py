@@ -33,19 +33,16 @@ from numpy.typing import NDArray
 from torch import nn
 from torchvision.models import quantization as tvq
 
-from perception.engines import ENGINES, QUANT_ENGINE, quant_engine
+from perception.engines import QUANT_ENGINE, quant_engine
 from perception.errors import ArtifactError
 
 __all__ = [
     "ASSETS",
     "ModelCard",
-    "ENGINES",
-    "QUANT_ENGINE",
     "build_ptq_twin",
     "build_slow",
     "load_fast",
     "load_slow",
-    "quant_engine",
     "quantization_warnings_filtered",
     "weights_identity",
 ]

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from PIL import Image
 from torch import nn
 
+from perception.engines import quant_engine
 from perception.errors import ArtifactError
 from perception.models import MODEL_CARD, ModelCard, load_fast, load_slow, weights_identity
 from perception.preprocess import Preprocessor
@@ -96,7 +97,7 @@ def trace_for_serving(model: nn.Module, example: torch.Tensor) -> torch.jit.Scri
 def load_model(kind: str, folder: Path, card: ModelCard, *,
                engine: str = "auto") -> tuple[nn.Module, Preprocessor, tuple[str, ...], str]:
     """The model of tier ``kind`` described by the card: module, preprocessing, score names, identity. An int8
-    model is packed for :func:`perception.models.quant_engine` ``(engine)``."""
+    model is packed for :func:`perception.engines.quant_engine` ``(engine)``."""
     entry = card.model(kind)
     pre = Preprocessor.from_dict(entry["preprocess"])
     path = folder / str(entry["weights"])
@@ -159,17 +160,16 @@ class Predictor:
              trace: bool = True, engine: str = "auto") -> Predictor:
         """The shipped model ``kind`` with the preprocessing recorded in its model card, traced for serving
         (``trace=False`` keeps the eager module); an int8 model runs with the quantized engine ``engine``
-        (:func:`perception.models.quant_engine`: ``auto`` is ``x86``, the card's, where torch has it)."""
+        (:func:`perception.engines.quant_engine`: ``auto`` is ``x86``, the card's, where torch has it)."""
         if kind not in ("fast", "slow"):
             raise ArtifactError(f"unknown model kind {kind!r} (fast or slow)")
         folder = Path(assets) if assets is not None else MODEL_CARD.parent
         card = ModelCard.load(folder / MODEL_CARD.name)
-        model, pre, scores, identity = load_model(kind, folder, card, engine=engine)
+        packed = None if card.model(kind)["architecture"] == "resnet18" else quant_engine(engine)
+        model, pre, scores, identity = load_model(kind, folder, card, engine=packed or engine)
         if threads is not None:
             torch.set_num_threads(threads)
-        int8 = card.model(kind)["architecture"] != "resnet18"
-        return cls(model, pre, kind, score_names=scores, identity=identity, trace=trace,
-                   engine=torch.backends.quantized.engine if int8 else None)
+        return cls(model, pre, kind, score_names=scores, identity=identity, trace=trace, engine=packed)
 
     def warmup(self, n: int = 3) -> None:
         x = np.zeros((self.preprocessor.height, self.preprocessor.width, 3), dtype=np.uint8)
