@@ -105,6 +105,17 @@ def iter_generate(
         yield images[lo:hi], poses[lo:hi]
 
 
+def chunk_bounds(start: int, n: int) -> list[tuple[int, int]]:
+    """``(first, count)`` of each chunk-aligned piece of images ``start .. start + n``: the jobs of
+    :func:`render_resized`, each rendering one chunk."""
+    bounds, k = [], start
+    while k < start + n:
+        step = min(_CHUNK - k % _CHUNK, start + n - k)
+        bounds.append((k, step))
+        k += step
+    return bounds
+
+
 def render_resized(
     split: str, start: int, n: int, seed: int, sizes: tuple[tuple[int, int], ...]
 ) -> tuple[list[NDArray[np.uint8]], NDArray[np.float32], NDArray[np.str_]]:

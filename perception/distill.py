@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 
-from perception.dataset import _CHUNK, render_chunks, render_resized
+from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 from perception.preprocess import Preprocessor
 from perception.train import progress_bar, warmup_cosine
@@ -104,12 +104,7 @@ def distillation_set(
     set's parameters (:func:`cached_arrays`).
     """
     sizes = ((teacher_pre.height, teacher_pre.width), (student_pre.height, student_pre.width))
-    bounds = []
-    k = start
-    while k < start + n:
-        step = min(_CHUNK - k % _CHUNK, start + n - k)  # chunk-aligned, so each render is one chunk
-        bounds.append((k, step))
-        k += step
+    bounds = chunk_bounds(start, n)  # chunk-aligned, so each render is one chunk
     keys = ("x", "y_slow", "y_true", "condition")
     chunks: dict[int, dict[str, NDArray[Any]]] = {}
     if parts is not None:

@@ -155,7 +155,8 @@ def _run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from
         if slow_from is not None:
             _slow_from(slow_from, slow_dir)
         else:
-            rec = train(slow_cfg, resume=(slow_dir / "checkpoint.pt").is_file(), quiet=quiet)
+            rec = train(slow_cfg, resume=(slow_dir / "checkpoint.pt").is_file(), quiet=quiet,
+                        workers=fast_cfg.workers)
             if rec is None:
                 return None
     slow_record = json.loads(slow_record_path.read_text())

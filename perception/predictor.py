@@ -166,7 +166,7 @@ class Predictor:
         folder = Path(assets) if assets is not None else MODEL_CARD.parent
         card = ModelCard.load(folder / MODEL_CARD.name)
         packed = None if card.model(kind)["architecture"] == "resnet18" else quant_engine(engine)
-        model, pre, scores, identity = load_model(kind, folder, card, engine=packed or engine)
+        model, pre, scores, identity = load_model(kind, folder, card, engine=engine)
         if threads is not None:
             torch.set_num_threads(threads)
         return cls(model, pre, kind, score_names=scores, identity=identity, trace=trace, engine=packed)

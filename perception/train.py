@@ -3,7 +3,8 @@
 The run is resumable: a checkpoint (model, optimizer, schedule, step, config) is written every
 ``--checkpoint-every`` steps and at the end of every epoch, and ``--resume`` continues from it with the same
 data order (each epoch's order is a permutation seeded by ``[seed, epoch]``). The training set is rendered
-once at start-up, at 360x200 like the dataset, and resized by the shared preprocessing.
+once at start-up (by worker processes, chunk by chunk), at 360x200 like the dataset, and resized by the shared
+preprocessing.
 
 At the end the fp32 state dict is saved with a model card (seed, data size, epochs, resolution, test MSE).
 """
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from perception.dataset import iter_generate
+from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.models import build_slow, predict_numpy
 from perception.preprocess import Preprocessor
 
@@ -55,19 +56,23 @@ class TrainConfig:
 
 
 def _render(split: str, n: int, seed: int, pre: Preprocessor, label: str, quiet: bool,
-            cache: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+            cache: Path | None = None, workers: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Render a split and resize it once: uint8 frames at the model's size, and the targets; with ``cache``,
-    kept in that file for a resumed run (reused only for the same split, size, seed and scene)."""
+    kept in that file for a resumed run (reused only for the same split, size, seed and scene). Chunks are
+    rendered by ``workers`` processes (every image is seeded by its chunk, so the set is the same for any
+    number of workers)."""
     from perception.distill import cached_arrays
     from perception.scenes import default_scene
 
     def build() -> dict[str, np.ndarray]:
         frames, targets = [], []
         bar = progress_bar(total=n, desc=f"render {label}", unit="img", quiet=quiet)
-        for images, poses in iter_generate(split, n, seed=seed):
-            frames.append(np.stack([pre.resize(im) for im in images]))
-            targets.append(poses.targets)
-            bar.update(len(images))
+        jobs = [(split, b, m, seed, ((pre.height, pre.width),)) for b, m in chunk_bounds(0, n)]
+        with render_chunks(render_resized, jobs, workers) as results:
+            for (small,), y, _ in results:
+                frames.append(small)
+                targets.append(y)
+                bar.update(len(small))
         bar.close()
         return {"x": np.concatenate(frames), "y": np.concatenate(targets)}
 
@@ -105,7 +110,7 @@ def evaluate_mse(model: nn.Module, frames: np.ndarray, targets: np.ndarray, pre:
 
 
 def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
-          max_steps: int | None = None) -> dict[str, Any] | None:
+          max_steps: int | None = None, workers: int = 2) -> dict[str, Any] | None:
     """Train, checkpointing as it goes; returns the training record, or ``None`` when ``max_steps`` stopped
     the run early (the checkpoint then holds it, for ``resume=True``)."""
     torch.set_num_threads(cfg.threads)
@@ -134,8 +139,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
         print(f"resuming at step {step} of {total}", file=sys.stderr)
 
     t0 = time.perf_counter()
-    x_train, y_train = _render("train", cfg.n_train, cfg.seed, pre, "train", quiet, out / "data_train.npz")
-    x_val, y_val = _render("calibration", cfg.n_val, cfg.seed, pre, "val", quiet, out / "data_val.npz")
+    x_train, y_train = _render("train", cfg.n_train, cfg.seed, pre, "train", quiet, out / "data_train.npz", workers)
+    x_val, y_val = _render("calibration", cfg.n_val, cfg.seed, pre, "val", quiet, out / "data_val.npz", workers)
     render_s = time.perf_counter() - t0
 
     def save_checkpoint() -> None:
@@ -185,7 +190,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
         print(f"stopped at step {step} of {total}; continue with --resume", file=sys.stderr)
         return None
 
-    x_test, y_test = _render("test", cfg.n_test, cfg.seed, pre, "test", quiet)
+    x_test, y_test = _render("test", cfg.n_test, cfg.seed, pre, "test", quiet, workers=workers)
     test_mse = evaluate_mse(model, x_test, y_test, pre)
     torch.save(model.state_dict(), out / "resnet18_taxinet_fp32.pt")
     record = {

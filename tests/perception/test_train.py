@@ -65,3 +65,19 @@ def test_a_run_draws_its_scene_and_resumes_only_with_it(tmp_path, monkeypatch):
         pass
     with use_scene(tmp_path / "old", "taxinet-v1"):
         pass
+
+
+def test_the_training_set_rendered_by_workers_is_the_one_rendered_in_process():
+    import numpy as np
+
+    from perception.dataset import iter_generate
+    from perception.preprocess import Preprocessor
+    from perception.train import _render
+
+    pre = Preprocessor(18, 32)
+    n = 260  # two chunks: two jobs, so two spawned workers render them
+    x, y = _render("calibration", n, 3, pre, "val", True, workers=2)
+    parts = list(iter_generate("calibration", n, seed=3))
+    np.testing.assert_array_equal(x, np.concatenate([np.stack([pre.resize(im) for im in ims]) for ims, _ in parts]))
+    np.testing.assert_array_equal(y, np.concatenate([p.targets for _, p in parts]))
+    assert x.shape == (n, 18, 32, 3)
