@@ -79,6 +79,16 @@ def _copy(src: Path, dst: Path) -> None:
     tmp.replace(dst)
 
 
+def slow_entry(record: dict[str, Any], weights: Path) -> dict[str, Any]:
+    """The model card's entry of a slow model trained as ``record`` says, whose weights are ``weights`` (the
+    entry that :func:`_slow_from` reads back)."""
+    from perception.models import weights_identity
+
+    return {"architecture": "resnet18", "weights": weights.name, "outputs": ["d", "theta"],
+            "description": "torchvision resnet18(weights=None), fp32, 2-output regression head (d/10, theta/30)",
+            "preprocess": record["preprocess"], "identity": weights_identity(weights), "training": record}
+
+
 def _slow_from(assets: Path, dest: Path) -> dict[str, Any]:
     """Take the slow model and its training record from an assets folder (a model card of either layout)."""
     card = json.loads((assets / "model_card.json").read_text())
@@ -182,10 +192,7 @@ def _run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from
     card_path = assets / "model_card.json"
     card: dict[str, Any] = json.loads(card_path.read_text()) if card_path.is_file() else {}
     card["models"] = {
-        "slow": {"architecture": "resnet18", "weights": SLOW_WEIGHTS_NAME, "outputs": ["d", "theta"],
-                 "description": "torchvision resnet18(weights=None), fp32, 2-output regression head (d/10, theta/30)",
-                 "preprocess": slow_record["preprocess"], "identity": weights_identity(assets / SLOW_WEIGHTS_NAME),
-                 "training": slow_record},
+        "slow": slow_entry(slow_record, assets / SLOW_WEIGHTS_NAME),
         "fast": {"architecture": "fast_tier", "weights": FAST_WEIGHTS_NAME, "hidden": fast_record["config"]["hidden"],
                  "views": fast_record["config"].get("views", 1),
                  "outputs": ["d", "theta", "gap_head"],

@@ -88,13 +88,14 @@ def test_the_kept_90x160_slow_model_is_what_its_card_says_and_slow_from_takes_it
     from pathlib import Path
 
     from perception.models import build_slow, weights_identity
-    from perception.pipeline import _slow_from
+    from perception.pipeline import _slow_from, slow_entry
     from perception.scenes import scene_of_card
 
     folder = Path(__file__).resolve().parents[2] / "models" / "slow-90x160"
     card = json.loads((folder / "model_card.json").read_text())
     entry = card["models"]["slow"]
     assert weights_identity(folder / entry["weights"]) == entry["identity"]  # the file the card describes
+    assert entry == slow_entry(entry["training"], folder / entry["weights"])  # the entry the pipeline writes
     assert entry["preprocess"]["height"] == 90 and entry["preprocess"]["width"] == 160
     assert entry["training"]["config"]["height"] == 90 and scene_of_card(folder / "model_card.json") == "xplane"
     assert entry["training"]["test_mse_normalized"] < 0.0060  # the bar it was kept by (shipped: 0.00631)
