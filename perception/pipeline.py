@@ -257,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", choices=SCENES, default="xplane",
                    help="the renderer of every image (perception.scenes); recorded in the run and the card")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--workers", type=int, default=f.workers,
+                   help="processes rendering the training images (both models)")
+    p.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (both models)")
     p.add_argument("--n-test", type=int, default=2000, help="test images for the model card's evaluation")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     g = p.add_argument_group("slow model")
@@ -282,8 +285,6 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--gap-loss", choices=["rank", "nll"], default=f.gap_loss, help="the gap head's loss")
     g.add_argument("--gap-weight", type=float, default=f.gap_weight,
                    help="weight of the gap head's loss on the trunk (0: the trunk ignores it)")
-    g.add_argument("--workers", type=int, default=f.workers, help="processes rendering the training images")
-    g.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints (both models)")
     from perception.finetune import FinetuneConfig
 
     ft = FinetuneConfig(folder="", base="")
