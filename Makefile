@@ -66,7 +66,7 @@ test: lint
 fleet-test: install
 	$(BIN)/python -m pytest -m fleet -p no:cacheprovider tests/loadtest/test_fleet.py $(PYTEST_ARGS)
 
-## images: the base image (debootstrap) and the four images, built with podman and this host's pip config
+## images: the base image (debootstrap) and the five images, built with podman and this host's pip config
 images: install
 	$(BIN)/python -m loadtest.containers build
 

@@ -1,7 +1,7 @@
 """The compose stack on podman: a base image from Debian's packages, the images built with this host's pip
 configuration, podman's Docker API for docker-compose, and the healthchecks that nobody else schedules.
 
-    python -m loadtest.containers build      # the base image and the four images, timed, with their sizes
+    python -m loadtest.containers build      # the base image and the five images, timed, with their sizes
     python -m loadtest.containers up         # build, make certs, docker-compose up -d until edge and cloud are
                                              # healthy (EDGECLOUD_CLOUD_TOKEN set)
     python -m loadtest.containers down       # docker-compose down
