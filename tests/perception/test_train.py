@@ -83,15 +83,16 @@ def test_the_training_set_rendered_by_workers_is_the_one_rendered_in_process():
     assert x.shape == (n, 18, 32, 3)
 
 
-def test_the_kept_90x160_slow_model_is_what_its_card_says_and_slow_from_takes_it(tmp_path):
-    """``models/slow-90x160``: the next fast tier's teacher, kept with a card that ``--slow-from`` reads."""
+def test_the_kept_90x160_pair_is_what_its_card_says_and_slow_from_takes_it(tmp_path):
+    """``models/next-90x160``: the next pair (a 90x160 slow model and the fast tier distilled from it), kept as
+    an assets folder whose card ``--slow-from`` and ``install --from`` read."""
     from pathlib import Path
 
     from perception.models import build_slow, weights_identity
     from perception.pipeline import _slow_from, slow_entry
     from perception.scenes import scene_of_card
 
-    folder = Path(__file__).resolve().parents[2] / "models" / "slow-90x160"
+    folder = Path(__file__).resolve().parents[2] / "models" / "next-90x160"
     card = json.loads((folder / "model_card.json").read_text())
     entry = card["models"]["slow"]
     assert weights_identity(folder / entry["weights"]) == entry["identity"]  # the file the card describes
@@ -102,3 +103,12 @@ def test_the_kept_90x160_slow_model_is_what_its_card_says_and_slow_from_takes_it
     build_slow().load_state_dict(torch.load(folder / entry["weights"], weights_only=True))
     record = _slow_from(folder, tmp_path / "slow")
     assert record["reused_from"] == str(folder) and (tmp_path / "slow" / "resnet18_taxinet_fp32.pt").is_file()
+    # the fast tier and the selector's table in the folder are the ones the card describes
+    from selector.calibration import Calibration
+
+    fast = card["models"]["fast"]
+    assert weights_identity(folder / fast["weights"]) == fast["identity"]
+    assert fast["preprocess"]["height"] == 54 and fast["training"]["teacher"]["preprocess"]["height"] == 90
+    table = Calibration.load(folder / "selector_calibration.json").table
+    assert table.source == fast["identity"] and table.feature == "score:gap_head"
+    assert card["evaluation"]["models"]["fast"]["all"]["mse_normalized"] < 0.00988  # the bar it was kept by
