@@ -42,8 +42,8 @@ class EdgeSettings(ServiceSettings):
                          "second intra-op thread only competes with them for the cores")
     quant_engine: Literal["auto", "x86", "fbgemm", "onednn", "qnnpack"] = Field(
         "auto", description="torch's quantized engine for the int8 fast tier; auto: x86, under which the model card "
-        "and the selector's table were measured, where this torch has it (else fbgemm, onednn, then qnnpack: their answers "
-        "differ in the last digits, see edgecloud-perception bench --engines)")
+        "and the selector's table were measured, where this torch has it (else fbgemm, onednn, then qnnpack: their "
+        "answers differ in the last digits, see edgecloud-perception bench --engines)")
     cloud_url: str = "http://127.0.0.1:8001"
     cloud_token: SecretStr = Field(..., description="the cloud's bearer token; never logged")
     cloud_ca: FilePath | None = Field(None, description="CA bundle (PEM) that the cloud's HTTPS certificate must be "
