@@ -91,6 +91,7 @@ def test_the_kept_90x160_pair_is_what_its_card_says_and_slow_from_takes_it(tmp_p
     from perception.models import build_slow, weights_identity
     from perception.pipeline import _slow_from, slow_entry
     from perception.scenes import scene_of_card
+    from selector.calibration import Calibration
 
     folder = Path(__file__).resolve().parents[2] / "models" / "next-90x160"
     card = json.loads((folder / "model_card.json").read_text())
@@ -104,8 +105,6 @@ def test_the_kept_90x160_pair_is_what_its_card_says_and_slow_from_takes_it(tmp_p
     record = _slow_from(folder, tmp_path / "slow")
     assert record["reused_from"] == str(folder) and (tmp_path / "slow" / "resnet18_taxinet_fp32.pt").is_file()
     # the fast tier and the selector's table in the folder are the ones the card describes
-    from selector.calibration import Calibration
-
     fast = card["models"]["fast"]
     assert weights_identity(folder / fast["weights"]) == fast["identity"]
     assert fast["preprocess"]["height"] == 54 and fast["training"]["teacher"]["preprocess"]["height"] == 90
