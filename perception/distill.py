@@ -1,7 +1,7 @@
 """Training the fast tier: a ResNet-18 student distilled from the slow model, with a head that ranks its own gap.
 
 The student (:class:`perception.fast_tier.FastTierNet`) sees the frame at a reduced resolution (54x96 by
-default, three quarters of the slow model's side) and learns two things from the slow model's outputs
+default, 0.6 of the slow model's side) and learns two things from the slow model's outputs
 ``y_slow`` on the same frames:
 
 * the regression, by MSE to ``y_slow`` (distillation: Lemma 1's gap ``L(y_fast, y_slow)`` is the loss);
@@ -54,7 +54,7 @@ class DistillConfig:
     train_start: int = 0
     n_val: int = 2_000
     val_start: int = 1_000
-    epochs: int = 4
+    epochs: int = 3
     qat_epochs: int = 1
     batch_size: int = 128
     lr: float = 2e-3

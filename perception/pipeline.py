@@ -3,7 +3,7 @@
 Stages, each written to its own folder under ``--out`` and skipped when its result is already there (an
 interrupted stage resumes from its checkpoint; run the same command again):
 
-1. ``slow``: the full ResNet-18 (fp32, 72x128) on the train split (:mod:`perception.train`), or, with
+1. ``slow``: the full ResNet-18 (fp32, 90x160) on the train split (:mod:`perception.train`), or, with
    ``--slow-from ASSETS``, the slow model of an earlier run, its training record kept;
 2. ``fast``: the fast tier, distilled from the slow model with its gap head, trained quantization-aware and
    converted to int8 (:mod:`perception.distill`);

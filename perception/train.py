@@ -41,8 +41,8 @@ class TrainConfig:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 200
-    height: int = 72
-    width: int = 128
+    height: int = 90
+    width: int = 160
     seed: int = 0
     threads: int = 2
     checkpoint_every: int = 200

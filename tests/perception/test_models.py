@@ -71,9 +71,9 @@ def test_the_card_records_how_each_tier_was_made(card, tiers):
     fc = f["training"]["config"]
     assert len(f["training"]["history"]) == fc["epochs"] + fc["qat_epochs"] and fc["qat_epochs"] >= 1
     assert [h["phase"] for h in f["training"]["history"]][-1] == "qat"
-    # the fast tier sees three quarters of the slow model's side
-    assert card.input_size("slow") == (72, 128) and card.input_size("fast") == (54, 96)
-    assert (fast.preprocessor.height, slow.preprocessor.height) == (54, 72)
+    # the fast tier sees 0.6 of the slow model's side
+    assert card.input_size("slow") == (90, 160) and card.input_size("fast") == (54, 96)
+    assert (fast.preprocessor.height, slow.preprocessor.height) == (54, 90)
     assert f["identity"] == fast.identity and s["identity"] == slow.identity
     assert fast.score_names == ("gap_head",)
     # the trunk is int8, the heads float

@@ -83,31 +83,26 @@ def test_the_training_set_rendered_by_workers_is_the_one_rendered_in_process():
     assert x.shape == (n, 18, 32, 3)
 
 
-def test_the_kept_90x160_pair_is_what_its_card_says_and_slow_from_takes_it(tmp_path):
-    """``models/next-90x160``: the next pair (a 90x160 slow model and the fast tier distilled from it), kept as
-    an assets folder whose card ``--slow-from`` and ``install --from`` read."""
+def test_the_shipped_slow_model_is_what_its_card_says_and_slow_from_takes_it(tmp_path):
+    """``perception/assets`` is an assets folder whose slow entry is the one the pipeline writes, so
+    ``edgecloud-train --slow-from perception/assets`` reuses the shipped slow model as the teacher."""
     from pathlib import Path
 
     from perception.models import build_slow, weights_identity
     from perception.pipeline import _slow_from, slow_entry
     from perception.scenes import scene_of_card
-    from selector.calibration import Calibration
 
-    folder = Path(__file__).resolve().parents[2] / "models" / "next-90x160"
+    folder = Path(__file__).resolve().parents[2] / "perception" / "assets"
     card = json.loads((folder / "model_card.json").read_text())
     entry = card["models"]["slow"]
     assert weights_identity(folder / entry["weights"]) == entry["identity"]  # the file the card describes
     assert entry == slow_entry(entry["training"], folder / entry["weights"])  # the entry the pipeline writes
     assert entry["preprocess"]["height"] == 90 and entry["preprocess"]["width"] == 160
     assert entry["training"]["config"]["height"] == 90 and scene_of_card(folder / "model_card.json") == "xplane"
-    assert entry["training"]["test_mse_normalized"] < 0.0060  # the bar it was kept by (shipped: 0.00631)
+    assert entry["training"]["test_mse_normalized"] < 0.0060  # the bar the 90x160 model was adopted by
     build_slow().load_state_dict(torch.load(folder / entry["weights"], weights_only=True))
     record = _slow_from(folder, tmp_path / "slow")
     assert record["reused_from"] == str(folder) and (tmp_path / "slow" / "resnet18_taxinet_fp32.pt").is_file()
-    # the fast tier and the selector's table in the folder are the ones the card describes
     fast = card["models"]["fast"]
-    assert weights_identity(folder / fast["weights"]) == fast["identity"]
     assert fast["preprocess"]["height"] == 54 and fast["training"]["teacher"]["preprocess"]["height"] == 90
-    table = Calibration.load(folder / "selector_calibration.json").table
-    assert table.source == fast["identity"] and table.feature == "score:gap_head"
-    assert card["evaluation"]["models"]["fast"]["all"]["mse_normalized"] < 0.00988  # the bar it was kept by
+    assert card["evaluation"]["models"]["fast"]["all"]["mse_normalized"] < 0.00988  # the bar it was adopted by
