@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
-from perception.preprocess import Preprocessor
+from perception.preprocess import FAST_INPUT_SIZE, Preprocessor
 from perception.train import progress_bar, warmup_cosine
 
 __all__ = ["DistillConfig", "distill", "distillation_set", "gap_loss_fn", "validate_fast_tier"]
@@ -61,8 +61,8 @@ class DistillConfig:
     qat_lr: float = 1e-4
     weight_decay: float = 1e-4
     warmup_steps: int = 200
-    height: int = 54
-    width: int = 96
+    height: int = FAST_INPUT_SIZE[0]
+    width: int = FAST_INPUT_SIZE[1]
     gap_loss: Literal["rank", "nll"] = "rank"
     gap_weight: float = 0.01
     rank_margin: float = 0.25
@@ -214,7 +214,7 @@ def validate_fast_tier(weights: str | Path, data_val: str | Path, cfg: DistillCo
 def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preprocessor, *, resume: bool = False,
             quiet: bool = False, max_steps: int | None = None) -> dict[str, Any] | None:
     """Train, quantize and save the fast tier; returns its record, or ``None`` when ``max_steps`` stopped it."""
-    from perception.models import load_slow, predict_numpy, quantization_warnings_filtered
+    from perception.models import load_slow, predict_numpy, quantization_warnings_filtered, weights_identity
     from perception.scenes import default_scene
 
     torch.set_num_threads(cfg.threads)
@@ -228,8 +228,9 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         return predict_numpy(teacher_model, x, batch_size=64)
 
     t0 = time.perf_counter()
-    meta = {"teacher": str(teacher_path), "teacher_pre": teacher_pre.to_dict(), "pre": pre.to_dict(), "seed": cfg.seed,
-            "scene": default_scene()}
+    # keyed on the teacher's weights, not their path: another run with the same teacher reuses the images
+    meta = {"teacher": weights_identity(teacher_path), "teacher_pre": teacher_pre.to_dict(), "pre": pre.to_dict(),
+            "seed": cfg.seed, "scene": default_scene()}
     train = cached_arrays(out / "data_train.npz", lambda: distillation_set(
         teacher, teacher_pre, pre, "train", cfg.train_start, cfg.n_train, seed=cfg.seed, workers=cfg.workers,
         desc="render train", quiet=quiet, parts=_parts_dir(out / "data_train.npz")),

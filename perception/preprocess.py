@@ -24,9 +24,14 @@ from PIL import Image, UnidentifiedImageError
 
 from perception.errors import DecodeError, ImageTooLargeError, UnsupportedFormatError
 
-__all__ = ["ACCEPTED_FORMATS", "Preprocessor", "decode_image"]
+__all__ = ["ACCEPTED_FORMATS", "FAST_INPUT_SIZE", "SLOW_INPUT_SIZE", "Preprocessor", "decode_image"]
 
 ACCEPTED_FORMATS = frozenset({"PNG", "JPEG"})
+#: ``(height, width)`` of the slow model's input in the training recipe (``edgecloud-train``'s default); a
+#: served model's own size is the one its model card records.
+SLOW_INPUT_SIZE = (90, 160)
+#: The fast tier's, 0.6 of the slow model's side.
+FAST_INPUT_SIZE = (54, 96)
 
 #: Channel statistics of the generated runway images (train split), fixed so preprocessing never drifts.
 DEFAULT_MEAN = (0.365, 0.367, 0.363)
@@ -103,8 +108,8 @@ class Preprocessor:
         (3, 72, 128)
     """
 
-    height: int = 72
-    width: int = 128
+    height: int = SLOW_INPUT_SIZE[0]
+    width: int = SLOW_INPUT_SIZE[1]
     mean: tuple[float, float, float] = DEFAULT_MEAN
     std: tuple[float, float, float] = DEFAULT_STD
 

@@ -25,7 +25,7 @@ from torch import nn
 
 from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.models import build_slow, predict_numpy
-from perception.preprocess import Preprocessor
+from perception.preprocess import SLOW_INPUT_SIZE, Preprocessor
 
 __all__ = ["TrainConfig", "progress_bar", "train", "warmup_cosine"]
 
@@ -41,8 +41,8 @@ class TrainConfig:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 200
-    height: int = 90
-    width: int = 160
+    height: int = SLOW_INPUT_SIZE[0]
+    width: int = SLOW_INPUT_SIZE[1]
     seed: int = 0
     threads: int = 2
     checkpoint_every: int = 200

@@ -100,6 +100,33 @@ def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene):
         _cfg(tmp_path, "x", gap_loss="mse")
 
 
+def test_a_run_with_the_same_teacher_weights_reuses_the_rendered_images_wherever_they_are(
+        tmp_path, first_scene, monkeypatch):
+    """The image cache is keyed on the teacher's weights, not on their path: ``--slow-from`` copies the slow
+    model into each run folder, and a new run with the same teacher must not render 60,000 images again."""
+    import shutil
+
+    from perception import distill as module
+
+    teacher, pre = _teacher(tmp_path)
+    assert distill(_cfg(tmp_path, "a"), teacher, pre, quiet=True, max_steps=0) is None  # renders, trains nothing
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    rendered: list[str] = []
+    real = module.distillation_set
+    monkeypatch.setattr(module, "distillation_set", lambda *a, **k: rendered.append(a[3]) or real(*a, **k))
+    same = tmp_path / "copy" / "teacher.pt"
+    same.parent.mkdir()
+    shutil.copy(teacher, same)
+    distill(_cfg(tmp_path, "b"), same, pre, quiet=True, max_steps=0)
+    assert rendered == []
+    torch.manual_seed(1)
+    other = tmp_path / "other" / "teacher.pt"  # the same name, other weights
+    other.parent.mkdir()
+    torch.save(build_slow().state_dict(), other)
+    distill(_cfg(tmp_path, "b"), other, pre, quiet=True, max_steps=0)
+    assert rendered == ["train", "calibration"]
+
+
 def _chunk(split, start, n, seed, sizes):
     """A stand-in for ``render_resized``: the same chunk for the same arguments, at once (the test is about
     which chunks get rendered and kept, not about the renderer)."""

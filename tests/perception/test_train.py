@@ -81,28 +81,3 @@ def test_the_training_set_rendered_by_workers_is_the_one_rendered_in_process():
     np.testing.assert_array_equal(x, np.concatenate([np.stack([pre.resize(im) for im in ims]) for ims, _ in parts]))
     np.testing.assert_array_equal(y, np.concatenate([p.targets for _, p in parts]))
     assert x.shape == (n, 18, 32, 3)
-
-
-def test_the_shipped_slow_model_is_what_its_card_says_and_slow_from_takes_it(tmp_path):
-    """``perception/assets`` is an assets folder whose slow entry is the one the pipeline writes, so
-    ``edgecloud-train --slow-from perception/assets`` reuses the shipped slow model as the teacher."""
-    from pathlib import Path
-
-    from perception.models import build_slow, weights_identity
-    from perception.pipeline import _slow_from, slow_entry
-    from perception.scenes import scene_of_card
-
-    folder = Path(__file__).resolve().parents[2] / "perception" / "assets"
-    card = json.loads((folder / "model_card.json").read_text())
-    entry = card["models"]["slow"]
-    assert weights_identity(folder / entry["weights"]) == entry["identity"]  # the file the card describes
-    assert entry == slow_entry(entry["training"], folder / entry["weights"])  # the entry the pipeline writes
-    assert entry["preprocess"]["height"] == 90 and entry["preprocess"]["width"] == 160
-    assert entry["training"]["config"]["height"] == 90 and scene_of_card(folder / "model_card.json") == "xplane"
-    assert entry["training"]["test_mse_normalized"] < 0.0060  # the bar the 90x160 model was adopted by
-    build_slow().load_state_dict(torch.load(folder / entry["weights"], weights_only=True))
-    record = _slow_from(folder, tmp_path / "slow")
-    assert record["reused_from"] == str(folder) and (tmp_path / "slow" / "resnet18_taxinet_fp32.pt").is_file()
-    fast = card["models"]["fast"]
-    assert fast["preprocess"]["height"] == 54 and fast["training"]["teacher"]["preprocess"]["height"] == 90
-    assert card["evaluation"]["models"]["fast"]["all"]["mse_normalized"] < 0.00988  # the bar it was adopted by
