@@ -83,27 +83,25 @@ def test_the_card_records_how_each_tier_was_made(card, tiers):
     assert card.data["runs"] and card.data["evaluation"]["n"] >= 2000
 
 
-def test_the_shipped_slow_model_is_what_its_card_says_and_slow_from_takes_it(tmp_path):
+def test_the_shipped_slow_model_is_what_its_card_says_and_slow_from_takes_it(card, tmp_path):
     """``perception/assets`` is an assets folder whose slow entry is the one the pipeline writes, so
     ``edgecloud-train --slow-from perception/assets`` reuses the shipped slow model as the teacher."""
     from perception.models import weights_identity
     from perception.pipeline import _slow_from, slow_entry
     from perception.scenes import scene_of_card
 
-    folder = ASSETS
-    card = json.loads(MODEL_CARD.read_text())
-    entry = card["models"]["slow"]
-    assert weights_identity(folder / entry["weights"]) == entry["identity"]  # the file the card describes
-    assert entry == slow_entry(entry["training"], folder / entry["weights"])  # the entry the pipeline writes
+    entry = card.model("slow")
+    assert weights_identity(ASSETS / entry["weights"]) == entry["identity"]  # the file the card describes
+    assert entry == slow_entry(entry["training"], ASSETS / entry["weights"])  # the entry the pipeline writes
     assert entry["preprocess"]["height"] == 90 and entry["preprocess"]["width"] == 160
     assert entry["training"]["config"]["height"] == 90 and scene_of_card(MODEL_CARD) == "xplane"
     assert entry["training"]["test_mse_normalized"] < 0.0060  # the bar the 90x160 model was adopted by
-    build_slow().load_state_dict(torch.load(folder / entry["weights"], weights_only=True))
-    record = _slow_from(folder, tmp_path / "slow")
-    assert record["reused_from"] == str(folder) and (tmp_path / "slow" / "resnet18_taxinet_fp32.pt").is_file()
-    fast = card["models"]["fast"]
+    build_slow().load_state_dict(torch.load(ASSETS / entry["weights"], weights_only=True))
+    record = _slow_from(ASSETS, tmp_path / "slow")
+    assert record["reused_from"] == str(ASSETS) and (tmp_path / "slow" / "resnet18_taxinet_fp32.pt").is_file()
+    fast = card.model("fast")
     assert fast["preprocess"]["height"] == 54 and fast["training"]["teacher"]["preprocess"]["height"] == 90
-    assert card["evaluation"]["models"]["fast"]["all"]["mse_normalized"] < 0.00988  # the bar it was adopted by
+    assert card.data["evaluation"]["models"]["fast"]["all"]["mse_normalized"] < 0.00988  # the bar it was adopted by
 
 
 def test_the_selector_calibration_images_touch_no_other_stage(card):
