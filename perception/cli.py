@@ -8,6 +8,7 @@
     edgecloud-perception bench                                                # fast vs slow latency
     edgecloud-perception calibrate                                            # the selector's calibration
     edgecloud-perception gap-analysis --n 4000                                # can a score rank the gap?
+    edgecloud-perception robustness --n 400                                   # errors under camera shifts
     edgecloud-perception side-by-side --folder DIR --scene xplane             # real frames beside renders
 
 Every command prints a table and, with ``--json FILE``, writes its figures as JSON.
@@ -460,6 +461,38 @@ def cmd_gap_analysis(args: argparse.Namespace) -> int:
 
 # -- side-by-side ------------------------------------------------------------------------------------------
 
+def cmd_robustness(args: argparse.Namespace) -> int:
+    from perception.dataset import generate
+    from perception.predictor import Predictor
+    from perception.robustness import PERTURBATIONS, format_robustness, robustness
+
+    names = None if args.perturbations == "all" else [n.strip() for n in args.perturbations.split(",")]
+    if names is not None and not set(names) <= set(PERTURBATIONS):
+        raise PerceptionError(f"unknown perturbation(s) {sorted(set(names) - set(PERTURBATIONS))}; known: "
+                              + ", ".join(PERTURBATIONS))
+    if args.n < 1:
+        raise PerceptionError("--n must be >= 1")
+    assets = _assets(args.assets)
+    fast = Predictor.load("fast", assets=assets, threads=args.threads)
+    slow = Predictor.load("slow", assets=assets, threads=args.threads)
+    images, poses = generate("test", args.n, seed=args.seed)
+    cond = poses.condition.astype(str)
+    if args.condition == "all":
+        keep = np.ones(len(cond), bool)
+    elif args.condition == "day":
+        keep = cond != "night"
+    else:
+        keep = cond == args.condition
+    if not keep.any():
+        raise PerceptionError(f"no {args.condition} frame among the first {args.n} test images")
+    res = robustness(fast, slow, images[keep], poses.targets[keep], names)
+    res |= {"split": "test", "seed": args.seed, "condition": args.condition}
+    print(format_robustness(res, f"test split, {res['n']} {args.condition} frames of the first {args.n}; RMSE of "
+                                 "each tier against the labels under each perturbation of the full frame"))
+    _write_json(res, args.json)
+    return 0
+
+
 def cmd_side_by_side(args: argparse.Namespace) -> int:
     """Real frames beside renders of their labelled poses (each frame's d, theta, s and condition)."""
     from PIL import Image
@@ -578,6 +611,19 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-mirror", action="store_true", help="skip the mirrored pass (and the mirror score)")
     a.add_argument("--json", help="write the figures to this file")
     a.set_defaults(func=cmd_gap_analysis)
+
+    r = sub.add_parser("robustness", help="both tiers' errors under exposure, colour, blur, JPEG and noise shifts",
+                       formatter_class=fmt)
+    r.add_argument("--assets", help=ASSETS_HELP)
+    r.add_argument("--n", type=int, default=400, help="first test images")
+    r.add_argument("--condition", choices=["all", "day", "morning", "afternoon", "overcast", "night"],
+                   default="all", help="only these frames (day: all but night)")
+    r.add_argument("--perturbations", default="all",
+                   help="comma-separated names of perception.robustness.PERTURBATIONS, or all")
+    r.add_argument("--seed", type=int, default=0, help="dataset seed")
+    r.add_argument("--threads", type=int, default=2, help="torch threads")
+    r.add_argument("--json", help="write the figures to this file")
+    r.set_defaults(func=cmd_robustness)
     return p
 
 

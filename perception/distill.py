@@ -39,6 +39,7 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 
+from perception.augment import PhotometricJitter
 from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 from perception.preprocess import FAST_INPUT_SIZE, Preprocessor
@@ -68,6 +69,9 @@ class DistillConfig:
     rank_margin: float = 0.25
     hidden: int = 128
     views: int = 2
+    #: probability that a training image is photometrically jittered (:class:`perception.augment.PhotometricJitter`);
+    #: its target stays the teacher's answer on the clean image
+    augment: float = 0.0
     seed: int = 0
     init_seed: int | None = None
     threads: int = 2
@@ -84,6 +88,8 @@ class DistillConfig:
             raise ValueError("lr and qat_lr must be > 0; weight_decay and gap_weight >= 0")
         if self.views not in (1, 2):
             raise ValueError("views must be 1 or 2")
+        if not 0.0 <= self.augment <= 1.0:
+            raise ValueError(f"augment must be a probability in [0, 1], got {self.augment}")
         if self.gap_loss not in ("rank", "nll"):
             raise ValueError(f"gap_loss must be 'rank' or 'nll', got {self.gap_loss!r}")
         if self.n_train < self.batch_size:
@@ -285,6 +291,18 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         tmp.replace(ckpt_path)
 
     x_train, y_train = train["x"], torch.from_numpy(train["y_slow"])
+    jitter = PhotometricJitter(p=cfg.augment) if cfg.augment > 0 else None
+    mean = torch.tensor(pre.mean, dtype=torch.float32)[:, None, None]
+    std = torch.tensor(pre.std, dtype=torch.float32)[:, None, None]
+
+    def jittered(images: NDArray[np.uint8], at: int) -> torch.Tensor:
+        """The batch jittered with a generator of this step (a resumed run draws the same) and standardized
+        as :meth:`Preprocessor.normalize` does."""
+        assert jitter is not None
+        gen = torch.Generator().manual_seed(int(np.random.default_rng([init_seed, at, 7]).integers(2**62)))
+        x01 = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
+        return ((jitter(x01, gen) - mean) / std).contiguous()
+
     stop_at = total if max_steps is None else min(total, step + max_steps)
     bar = progress_bar(total=total, desc="fast tier", unit="step", quiet=quiet)
     bar.update(step)
@@ -304,7 +322,7 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         b = step % steps_per_epoch
         idx = np.sort(order[b * cfg.batch_size:(b + 1) * cfg.batch_size])
         model.train()
-        x = torch.from_numpy(pre.normalize(x_train[idx]))
+        x = torch.from_numpy(pre.normalize(x_train[idx])) if jitter is None else jittered(x_train[idx], step)
         y_slow = y_train[idx]
         y, s = model.both(x, detach_gap=cfg.gap_weight == 0)
         err = (y - y_slow).square().sum(dim=1)

@@ -283,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="2: every frame is also seen mirrored (one batch of two); the answer is the views' mean "
                         "and the gap head reads both")
     g.add_argument("--gap-loss", choices=["rank", "nll"], default=f.gap_loss, help="the gap head's loss")
+    g.add_argument("--augment", type=float, default=f.augment, metavar="P",
+                   help="probability that a training image is photometrically jittered (exposure, contrast, colour, "
+                        "noise; perception.augment); its target stays the teacher's answer on the clean image")
     g.add_argument("--gap-weight", type=float, default=f.gap_weight,
                    help="weight of the gap head's loss on the trunk (0: the trunk ignores it)")
     from perception.finetune import FinetuneConfig
@@ -327,7 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  epochs=args.fast_epochs, qat_epochs=args.qat_epochs,
                                  batch_size=args.fast_batch_size, lr=args.fast_lr, height=args.fast_height,
                                  width=args.fast_width, views=args.views, gap_loss=args.gap_loss,
-                                 gap_weight=args.gap_weight,
+                                 gap_weight=args.gap_weight, augment=args.augment,
                                  seed=args.seed, threads=args.threads, workers=args.workers,
                                  checkpoint_every=args.checkpoint_every)
         if args.slow_from is not None and not (args.slow_from / "model_card.json").is_file():

@@ -115,3 +115,42 @@ def test_side_by_side_pictures_real_frames_beside_renders_of_their_poses(tmp_pat
     assert Image.open(out).size == (720, 400)
     assert main(["side-by-side", "--folder", str(tmp_path / "f"), "--frames", "5", "--out", str(out)]) == 2
     assert "frames must lie in 0..2" in capsys.readouterr().err
+
+
+@pytest.mark.model
+def test_robustness_scores_both_tiers_on_the_same_perturbed_frames(tmp_path, capsys):
+    from perception.cli import evaluate_models
+    from perception.models import ASSETS
+
+    out = tmp_path / "robust.json"
+    assert main(["robustness", "--n", "24", "--perturbations", "clean,dark x0.6", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["n"] == 24 and list(res["perturbations"]) == ["clean", "dark x0.6"]
+    clean, dark = res["perturbations"]["clean"], res["perturbations"]["dark x0.6"]
+    # the clean row is what evaluate measures on the same frames
+    ev = evaluate_models(ASSETS, 24, 0, 2)["models"]
+    for kind in ("slow", "fast"):
+        assert clean[f"{kind}_rmse_d_m"] == pytest.approx(ev[kind]["all"]["rmse_d_m"], rel=1e-5)
+        assert clean[f"{kind}_rmse_theta_deg"] == pytest.approx(ev[kind]["all"]["rmse_theta_deg"], rel=1e-5)
+        assert dark[f"{kind}_rmse_d_m"] != clean[f"{kind}_rmse_d_m"]
+    assert dark["ratio_theta"] == pytest.approx(dark["fast_rmse_theta_deg"] / dark["slow_rmse_theta_deg"])
+    assert "dark x0.6" in capsys.readouterr().out
+
+
+def test_robustness_refuses_unknown_perturbations_and_empty_selections(capsys):
+    assert main(["robustness", "--perturbations", "clean,fisheye"]) == 2
+    assert "unknown perturbation(s) ['fisheye']" in capsys.readouterr().err
+    assert main(["robustness", "--n", "0"]) == 2
+    assert "--n must be >= 1" in capsys.readouterr().err
+
+
+def test_the_perturbations_keep_the_frame_and_are_deterministic():
+    from perception.dataset import generate
+    from perception.robustness import PERTURBATIONS
+
+    frame = generate("test", 1, seed=0)[0][0]
+    for name, f in PERTURBATIONS.items():
+        a, b = f(frame), f(frame.copy())
+        assert a.shape == frame.shape and a.dtype == np.uint8, name
+        np.testing.assert_array_equal(a, b, err_msg=name)
+        assert (name == "clean") == np.array_equal(a, frame), name

@@ -79,12 +79,15 @@ def _cfg(tmp_path, name, **kw):
     return DistillConfig(**(base | kw))
 
 
-def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene):
+@pytest.mark.parametrize("augment", [0.0, 0.5])
+def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene, augment):
+    """Also with photometric jitter: its draws are seeded by the step, so a resumed run jitters the same."""
     teacher, pre = _teacher(tmp_path)
-    full = distill(_cfg(tmp_path, "full"), teacher, pre, quiet=True)
+    full = distill(_cfg(tmp_path, "full", augment=augment), teacher, pre, quiet=True)
     assert full is not None and [h["phase"] for h in full["history"]] == ["float", "qat"]
     assert {"mse_to_slow", "score_spearman", "score_headroom"} <= set(full["val_int8"])
-    cfg = _cfg(tmp_path, "split")
+    assert full["config"]["augment"] == augment
+    cfg = _cfg(tmp_path, "split", augment=augment)
     assert distill(cfg, teacher, pre, quiet=True, max_steps=4) is None  # stops in the QAT phase
     assert torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)["phase"] == "qat"
     resumed = distill(cfg, teacher, pre, quiet=True, resume=True)
@@ -95,9 +98,11 @@ def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene):
         if isinstance(v, torch.Tensor) and v.is_floating_point():
             torch.testing.assert_close(v, b[k], rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="another configuration"):
-        distill(_cfg(tmp_path, "split", lr=1e-4), teacher, pre, quiet=True, resume=True)
+        distill(_cfg(tmp_path, "split", augment=augment, lr=1e-4), teacher, pre, quiet=True, resume=True)
     with pytest.raises(ValueError, match="gap_loss"):
         _cfg(tmp_path, "x", gap_loss="mse")
+    with pytest.raises(ValueError, match="augment"):
+        _cfg(tmp_path, "x", augment=1.5)
 
 
 def test_a_run_with_the_same_teacher_weights_reuses_the_rendered_images_wherever_they_are(
