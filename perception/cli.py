@@ -459,7 +459,7 @@ def cmd_gap_analysis(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- side-by-side ------------------------------------------------------------------------------------------
+# -- robustness ------------------------------------------------------------------------------------------
 
 def cmd_robustness(args: argparse.Namespace) -> int:
     from perception.dataset import generate
@@ -492,6 +492,8 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     _write_json(res, args.json)
     return 0
 
+
+# -- side-by-side ------------------------------------------------------------------------------------------
 
 def cmd_side_by_side(args: argparse.Namespace) -> int:
     """Real frames beside renders of their labelled poses (each frame's d, theta, s and condition)."""
