@@ -464,12 +464,10 @@ def cmd_gap_analysis(args: argparse.Namespace) -> int:
 def cmd_robustness(args: argparse.Namespace) -> int:
     from perception.dataset import generate
     from perception.predictor import Predictor
-    from perception.robustness import PERTURBATIONS, format_robustness, robustness
+    from perception.robustness import check_names, format_robustness, robustness
 
-    names = None if args.perturbations == "all" else [n.strip() for n in args.perturbations.split(",")]
-    if names is not None and not set(names) <= set(PERTURBATIONS):
-        raise PerceptionError(f"unknown perturbation(s) {sorted(set(names) - set(PERTURBATIONS))}; known: "
-                              + ", ".join(PERTURBATIONS))
+    # checked before any model loads or frame renders
+    names = None if args.perturbations == "all" else check_names([n.strip() for n in args.perturbations.split(",")])
     if args.n < 1:
         raise PerceptionError("--n must be >= 1")
     assets = _assets(args.assets)

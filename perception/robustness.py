@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image, ImageEnhance, ImageFilter
 
-__all__ = ["PERTURBATIONS", "robustness"]
+__all__ = ["PERTURBATIONS", "check_names", "format_robustness", "robustness"]
 
 _Frame = NDArray[np.uint8]
 
@@ -73,16 +73,21 @@ PERTURBATIONS: dict[str, Callable[[_Frame], _Frame]] = {
 }
 
 
+def check_names(names: list[str]) -> list[str]:
+    """``names`` if every one is a key of :data:`PERTURBATIONS`; else ``ValueError`` naming the unknown ones."""
+    unknown = sorted(set(names) - set(PERTURBATIONS))
+    if unknown:
+        raise ValueError(f"unknown perturbation(s) {unknown}; known: {', '.join(PERTURBATIONS)}")
+    return names
+
+
 def robustness(fast: Any, slow: Any, images: _Frame, y_true: NDArray[np.floating[Any]],
                names: list[str] | None = None) -> dict[str, Any]:
     """RMSE (m, deg) of both tiers (:class:`perception.predictor.Predictor`) on ``images`` under each
     perturbation of ``names`` (default: all), and the fast tier's ratio to the slow model's."""
     from perception.runway import D_NORM, THETA_NORM
 
-    names = list(PERTURBATIONS) if names is None else names
-    unknown = sorted(set(names) - set(PERTURBATIONS))
-    if unknown:
-        raise ValueError(f"unknown perturbation(s) {unknown}; known: {', '.join(PERTURBATIONS)}")
+    names = list(PERTURBATIONS) if names is None else check_names(names)
     scale = np.array([D_NORM, THETA_NORM])
     rows: dict[str, Any] = {}
     for name in names:
