@@ -16,13 +16,16 @@ temperature (a gain per channel) is a plain product.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numpy as np
 import torch
 import torchvision.transforms.v2.functional as TF
+from numpy.typing import NDArray
 
-__all__ = ["PhotometricJitter"]
+__all__ = ["PhotometricJitter", "jittered_inputs"]
 
 
 @dataclass(frozen=True)
@@ -86,3 +89,15 @@ class PhotometricJitter:
             im = im * gains[k][:, None, None] + sigma[k] * noise[k]
             out[k] = im.clamp(0.0, 1.0)
         return out
+
+
+def jittered_inputs(jitter: PhotometricJitter, images: NDArray[np.uint8], mean: Sequence[float],
+                    std: Sequence[float], key: Sequence[int]) -> torch.Tensor:
+    """A training batch: ``images`` (``(n, H, W, 3)`` uint8) jittered with a generator seeded by ``key`` (a
+    run's seed and step: a resumed run draws the same), then standardized as
+    :meth:`perception.preprocess.Preprocessor.normalize` does; ``(n, 3, H, W)`` float32."""
+    gen = torch.Generator().manual_seed(int(np.random.default_rng(list(key)).integers(2**62)))
+    x01 = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
+    m = torch.tensor(mean, dtype=torch.float32)[:, None, None]
+    s = torch.tensor(std, dtype=torch.float32)[:, None, None]
+    return ((jitter(x01, gen) - m) / s).contiguous()

@@ -108,16 +108,14 @@ def cmd_install(args: argparse.Namespace) -> int:
 # -- evaluate -----------------------------------------------------------------------------------------
 
 def _errors(y: np.ndarray, y_true: np.ndarray, cond: np.ndarray) -> dict[str, dict[str, float]]:
-    from perception.runway import D_NORM, THETA_NORM
+    from perception.runway import rmse_m_deg
 
-    err = y - y_true
     rows = {"all": np.ones(len(y), dtype=bool)} | {c: cond == c for c in sorted(set(cond.tolist()))}
     per = {}
     for name, m in rows.items():
-        e = err[m]
-        per[name] = {"n": int(m.sum()), "mse_normalized": float(np.mean(np.square(e).sum(axis=1))),
-                     "rmse_d_m": float(np.sqrt(np.mean(np.square(e[:, 0]))) * D_NORM),
-                     "rmse_theta_deg": float(np.sqrt(np.mean(np.square(e[:, 1]))) * THETA_NORM)}
+        rmse_d, rmse_theta = rmse_m_deg(y[m], y_true[m])
+        per[name] = {"n": int(m.sum()), "mse_normalized": float(np.mean(np.square(y[m] - y_true[m]).sum(axis=1))),
+                     "rmse_d_m": rmse_d, "rmse_theta_deg": rmse_theta}
     return per
 
 

@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 
-from perception.augment import PhotometricJitter
+from perception.augment import PhotometricJitter, jittered_inputs
 from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 from perception.preprocess import FAST_INPUT_SIZE, Preprocessor
@@ -292,16 +292,6 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
 
     x_train, y_train = train["x"], torch.from_numpy(train["y_slow"])
     jitter = PhotometricJitter(p=cfg.augment) if cfg.augment > 0 else None
-    mean = torch.tensor(pre.mean, dtype=torch.float32)[:, None, None]
-    std = torch.tensor(pre.std, dtype=torch.float32)[:, None, None]
-
-    def jittered(images: NDArray[np.uint8], at: int) -> torch.Tensor:
-        """The batch jittered with a generator of this step (a resumed run draws the same) and standardized
-        as :meth:`Preprocessor.normalize` does."""
-        assert jitter is not None
-        gen = torch.Generator().manual_seed(int(np.random.default_rng([init_seed, at, 7]).integers(2**62)))
-        x01 = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
-        return ((jitter(x01, gen) - mean) / std).contiguous()
 
     stop_at = total if max_steps is None else min(total, step + max_steps)
     bar = progress_bar(total=total, desc="fast tier", unit="step", quiet=quiet)
@@ -322,7 +312,8 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         b = step % steps_per_epoch
         idx = np.sort(order[b * cfg.batch_size:(b + 1) * cfg.batch_size])
         model.train()
-        x = torch.from_numpy(pre.normalize(x_train[idx])) if jitter is None else jittered(x_train[idx], step)
+        x = (torch.from_numpy(pre.normalize(x_train[idx])) if jitter is None
+             else jittered_inputs(jitter, x_train[idx], pre.mean, pre.std, (init_seed, step, 7)))
         y_slow = y_train[idx]
         y, s = model.both(x, detach_gap=cfg.gap_weight == 0)
         err = (y - y_slow).square().sum(dim=1)

@@ -270,6 +270,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--slow-lr", type=float, default=s.lr, help="peak learning rate (AdamW, cosine)")
     g.add_argument("--slow-height", type=int, default=s.height, help="input height")
     g.add_argument("--slow-width", type=int, default=s.width, help="input width")
+    g.add_argument("--slow-augment", type=float, default=s.augment, metavar="P",
+                   help="probability that a training image is photometrically jittered (perception.augment); its "
+                        "label is unchanged")
     g = p.add_argument_group("fast tier")
     g.add_argument("--fast-n-train", type=int, default=f.n_train, help="training images (train split)")
     g.add_argument("--fast-n-val", type=int, default=f.n_val, help="validation images (calibration split)")
@@ -325,7 +328,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         slow_cfg = TrainConfig(out=str(out / "slow"), n_train=args.slow_n_train, n_val=args.slow_n_val,
                                epochs=args.slow_epochs, batch_size=args.slow_batch_size, lr=args.slow_lr,
                                height=args.slow_height, width=args.slow_width, seed=args.seed, threads=args.threads,
-                               checkpoint_every=args.checkpoint_every)
+                               checkpoint_every=args.checkpoint_every, augment=args.slow_augment)
         fast_cfg = DistillConfig(out=str(out / "fast"), n_train=args.fast_n_train, n_val=args.fast_n_val,
                                  epochs=args.fast_epochs, qat_epochs=args.qat_epochs,
                                  batch_size=args.fast_batch_size, lr=args.fast_lr, height=args.fast_height,

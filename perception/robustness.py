@@ -85,18 +85,16 @@ def robustness(fast: Any, slow: Any, images: _Frame, y_true: NDArray[np.floating
                names: list[str] | None = None) -> dict[str, Any]:
     """RMSE (m, deg) of both tiers (:class:`perception.predictor.Predictor`) on ``images`` under each
     perturbation of ``names`` (default: all), and the fast tier's ratio to the slow model's."""
-    from perception.runway import D_NORM, THETA_NORM
+    from perception.runway import rmse_m_deg
 
     names = list(PERTURBATIONS) if names is None else check_names(names)
-    scale = np.array([D_NORM, THETA_NORM])
     rows: dict[str, Any] = {}
     for name in names:
         x = np.stack([PERTURBATIONS[name](a) for a in images])
         row: dict[str, float] = {}
         for kind, model in (("slow", slow), ("fast", fast)):
             y, _ = model.outputs(model.preprocessor.batch(x))
-            rmse = np.sqrt(np.mean(np.square((y - y_true) * scale), axis=0))
-            row[f"{kind}_rmse_d_m"], row[f"{kind}_rmse_theta_deg"] = float(rmse[0]), float(rmse[1])
+            row[f"{kind}_rmse_d_m"], row[f"{kind}_rmse_theta_deg"] = rmse_m_deg(y, y_true)
         row["ratio_d"] = row["fast_rmse_d_m"] / row["slow_rmse_d_m"]
         row["ratio_theta"] = row["fast_rmse_theta_deg"] / row["slow_rmse_theta_deg"]
         rows[name] = row

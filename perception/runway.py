@@ -48,6 +48,7 @@ __all__ = [
     "Poses",
     "RunwayRenderer",
     "RunwayStyle",
+    "rmse_m_deg",
 ]
 
 Array = NDArray[np.float32]
@@ -65,6 +66,14 @@ D_MAX = 10.0  # meters: the largest cross-track error a pose is generated with
 THETA_MAX = 25.0  # degrees: the largest heading error
 #: The box the normalized labels ``(d / 10, theta / 30)`` live in; served answers are clipped to it.
 LABEL_BOX = (np.array([-D_MAX / D_NORM, -THETA_MAX / THETA_NORM]), np.array([D_MAX / D_NORM, THETA_MAX / THETA_NORM]))
+
+
+def rmse_m_deg(y: NDArray[np.floating], y_true: NDArray[np.floating]) -> tuple[float, float]:
+    """Cross-track (m) and heading (deg) RMSE of normalized answers ``(d / D_NORM, theta / THETA_NORM)``,
+    ``(n, 2)`` each: the unit every report of the perception task gives."""
+    err = np.asarray(y, dtype=np.float64) - np.asarray(y_true, dtype=np.float64)
+    rmse = np.sqrt(np.mean(np.square(err), axis=0)) * (D_NORM, THETA_NORM)
+    return float(rmse[0]), float(rmse[1])
 
 
 @dataclass(frozen=True)

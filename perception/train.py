@@ -4,7 +4,8 @@ The run is resumable: a checkpoint (model, optimizer, schedule, step, config) is
 ``--checkpoint-every`` steps and at the end of every epoch, and ``--resume`` continues from it with the same
 data order (each epoch's order is a permutation seeded by ``[seed, epoch]``). The training set is rendered
 once at start-up (by worker processes, chunk by chunk), at 360x200 like the dataset, and resized by the shared
-preprocessing.
+preprocessing. With ``augment`` > 0 a share of every batch is photometrically jittered
+(:mod:`perception.augment`, drawn per step so a resumed run draws the same) with its labels unchanged.
 
 At the end the fp32 state dict is saved with a model card (seed, data size, epochs, resolution, test MSE).
 """
@@ -23,6 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from perception.augment import PhotometricJitter, jittered_inputs
 from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.models import build_slow, predict_numpy
 from perception.preprocess import SLOW_INPUT_SIZE, Preprocessor
@@ -46,6 +48,9 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2
     checkpoint_every: int = 200
+    #: probability that a training image is photometrically jittered (:class:`perception.augment.PhotometricJitter`);
+    #: its label is unchanged (exposure and colour do not move the pose). 0: the images as rendered.
+    augment: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("n_train", "n_val", "n_test", "epochs", "batch_size", "threads", "checkpoint_every"):
@@ -53,6 +58,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1")
         if not (self.lr > 0 and self.weight_decay >= 0):
             raise ValueError("lr must be > 0 and weight_decay >= 0")
+        if not 0.0 <= self.augment <= 1.0:
+            raise ValueError(f"augment must be a probability in [0, 1], got {self.augment}")
 
 
 def _render(split: str, n: int, seed: int, pre: Preprocessor, label: str, quiet: bool,
@@ -150,6 +157,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
         tmp.replace(ckpt_path)
 
     loss_fn = nn.MSELoss()
+    jitter = PhotometricJitter(p=cfg.augment) if cfg.augment > 0 else None
     start_step = step
     t_train = time.perf_counter()
     bar = progress_bar(total=total, desc="train", unit="step", quiet=quiet)
@@ -162,7 +170,8 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
         running = []
         for b in range(step % steps_per_epoch, steps_per_epoch):
             idx = np.sort(order[b * cfg.batch_size:(b + 1) * cfg.batch_size])
-            x = torch.from_numpy(pre.normalize(x_train[idx]))
+            x = (torch.from_numpy(pre.normalize(x_train[idx])) if jitter is None
+                 else jittered_inputs(jitter, x_train[idx], pre.mean, pre.std, (cfg.seed, step, 7)))
             y = torch.from_numpy(y_train[idx])
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(model(x), y)

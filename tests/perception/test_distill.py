@@ -199,6 +199,9 @@ def test_the_command_refuses_bad_arguments(tmp_path, capsys):
     assert "unknown stage" in capsys.readouterr().err
     assert train_main(["--out", str(tmp_path / "x"), "--slow-from", str(tmp_path / "nowhere")]) == 2
     assert "model_card.json not found" in capsys.readouterr().err
+    for flag in ("--slow-augment", "--augment"):
+        assert train_main(["--out", str(tmp_path / "x"), flag, "1.5"]) == 2
+        assert "augment must be a probability" in capsys.readouterr().err
 
 
 def test_cached_arrays_makes_its_folder_and_reuses_what_it_wrote(tmp_path):

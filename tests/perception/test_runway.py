@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from perception.runway import CONDITIONS, Camera, Poses, RunwayRenderer
+from perception.runway import CONDITIONS, D_NORM, THETA_NORM, Camera, Poses, RunwayRenderer, rmse_m_deg
 
 
 @pytest.fixture(scope="module")
@@ -156,3 +156,11 @@ def test_camera_validation():
     small = RunwayRenderer(Camera(width=64, height_px=36))
     images = small.render(small.sample_poses(np.random.default_rng(0), 2), np.random.default_rng(0))
     assert images.shape == (2, 36, 64, 3)
+
+
+def test_rmse_is_reported_in_meters_and_degrees():
+    y_true = np.zeros((4, 2), dtype=np.float32)
+    y = np.array([[0.1, 0.0], [-0.1, 0.0], [0.1, 1 / 30], [-0.1, -1 / 30]], dtype=np.float32)
+    d, th = rmse_m_deg(y, y_true)
+    assert d == pytest.approx(0.1 * D_NORM) and th == pytest.approx(math.sqrt(0.5) / 30 * THETA_NORM)
+    assert rmse_m_deg(y_true, y_true) == (0.0, 0.0)

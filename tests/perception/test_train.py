@@ -11,20 +11,23 @@ from perception.train import TrainConfig, train
 pytestmark = [pytest.mark.model, pytest.mark.usefixtures("first_scene")]  # a test below sets its own scene
 
 
-def _cfg(tmp_path, name):
-    return TrainConfig(out=str(tmp_path / name), n_train=64, n_val=16, n_test=16, epochs=2, batch_size=16,
-                       height=32, width=48, warmup_steps=2, checkpoint_every=3, threads=1)
+def _cfg(tmp_path, name, **kw):
+    return TrainConfig(**{"out": str(tmp_path / name), "n_train": 64, "n_val": 16, "n_test": 16, "epochs": 2,
+                          "batch_size": 16, "height": 32, "width": 48, "warmup_steps": 2, "checkpoint_every": 3,
+                          "threads": 1, **kw})
 
 
-def test_tiny_run_writes_weights_record_and_resumes_to_the_same_result(tmp_path):
-    full = train(_cfg(tmp_path, "full"), quiet=True)
+@pytest.mark.parametrize("augment", [0.0, 0.5])
+def test_tiny_run_writes_weights_record_and_resumes_to_the_same_result(tmp_path, augment):
+    full = train(_cfg(tmp_path, "full", augment=augment), quiet=True)
     assert full is not None
     assert len(full["history"]) == 2 and full["history"][-1]["step"] == 8
     assert full["test_mse_normalized"] > 0 and full["trivial_test_mse_normalized"] > 0
     rec = json.loads((tmp_path / "full" / "training.json").read_text())
     assert rec["config"]["n_train"] == 64 and rec["preprocess"]["height"] == 32
+    assert rec["config"]["augment"] == augment
 
-    cfg = _cfg(tmp_path, "split")
+    cfg = _cfg(tmp_path, "split", augment=augment)
     assert train(cfg, quiet=True, max_steps=5) is None  # stops inside the second epoch
     ck = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)
     assert ck["step"] == 5
@@ -34,6 +37,9 @@ def test_tiny_run_writes_weights_record_and_resumes_to_the_same_result(tmp_path)
     b = torch.load(tmp_path / "split" / "resnet18_taxinet_fp32.pt", weights_only=True)
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
+    if augment:  # the jitter reached the batches: the same run without it ends elsewhere
+        plain = train(_cfg(tmp_path, "plain"), quiet=True)
+        assert plain is not None and plain["history"][0]["train_mse"] != full["history"][0]["train_mse"]
 
 
 def test_resume_refuses_another_configuration_and_a_missing_checkpoint(tmp_path, capsys):
@@ -43,6 +49,8 @@ def test_resume_refuses_another_configuration_and_a_missing_checkpoint(tmp_path,
     train(cfg, quiet=True, max_steps=2)
     with pytest.raises(ValueError, match="another configuration"):
         train(TrainConfig(**{**cfg.__dict__, "lr": 1e-4}), resume=True, quiet=True)
+    with pytest.raises(ValueError, match="augment"):
+        TrainConfig(augment=1.5)
     assert main(["--out", str(tmp_path / "x"), "--slow-epochs", "0"]) == 2
     assert "epochs must be >= 1" in capsys.readouterr().err
 
