@@ -148,12 +148,25 @@ def render_chunks(fn: Callable[..., _R], jobs: Sequence[tuple[Any, ...]], worker
     if len(jobs) <= 1:
         yield (fn(*job) for job in jobs)
         return
-    from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(fn, *job) for job in jobs]
-        yield (f.result() for f in futures)
+    pool = get_context("spawn").Pool(workers)
+    try:
+        yield pool.imap(_call, [(fn, job) for job in jobs])
+    except BaseException:
+        # the caller stopped (an error, Ctrl-C, SIGTERM): the workers stop too, mid-chunk, instead of
+        # rendering the chunks nobody will read
+        pool.terminate()
+        raise
+    else:
+        pool.close()
+    finally:
+        pool.join()
+
+
+def _call(fn_job: tuple[Callable[..., _R], tuple[Any, ...]]) -> _R:
+    fn, job = fn_job
+    return fn(*job)
 
 
 def generate(

@@ -120,3 +120,20 @@ def test_a_single_chunk_is_rendered_in_this_process_and_none_starts_nothing():
     assert seen == [os.getpid()]
     with render_chunks(job, [], workers=2) as results:
         assert list(results) == []
+
+
+def _slow_chunk(k):
+    import time
+
+    time.sleep(30)
+    return k
+
+
+def test_a_caller_that_stops_stops_the_render_workers():
+    import multiprocessing
+
+    with pytest.raises(RuntimeError, match="caller stopped"):
+        with render_chunks(_slow_chunk, [(k,) for k in range(6)], workers=2):
+            assert multiprocessing.active_children()  # the pool is up
+            raise RuntimeError("caller stopped")
+    assert not multiprocessing.active_children()  # terminated, not left to sleep through their chunks

@@ -89,3 +89,39 @@ def test_the_training_set_rendered_by_workers_is_the_one_rendered_in_process():
     np.testing.assert_array_equal(x, np.concatenate([np.stack([pre.resize(im) for im in ims]) for ims, _ in parts]))
     np.testing.assert_array_equal(y, np.concatenate([p.targets for _, p in parts]))
     assert x.shape == (n, 18, 32, 3)
+
+
+def test_sigterm_stops_the_run_and_its_render_workers(tmp_path):
+    """A run stopped by SIGTERM (a scheduler, ``kill``) unwinds as Ctrl-C does: a clear message, exit 143,
+    and no render worker left behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    log = tmp_path / "stderr"
+    with log.open("wb") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "perception.pipeline", "--out", str(tmp_path / "run"),
+                                 "--stages", "slow", "--slow-n-train", "8192", "--workers", "2", "--threads", "1"],
+                                stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while b"render train" not in log.read_bytes():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.2)
+        time.sleep(3)  # the workers are up and rendering
+        os.kill(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM, log.read_text()
+        assert "terminated; the last checkpoint is kept" in log.read_text()
+        deadline = time.monotonic() + 10
+        while True:  # nothing of the run's session is left
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break
+            assert time.monotonic() < deadline, "render workers outlived the run"
+            time.sleep(0.2)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
