@@ -363,6 +363,7 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         "config": asdict(cfg),
         "preprocess": pre.to_dict(),
         "teacher": {"weights": str(teacher_path), "preprocess": teacher_pre.to_dict()},
+        "jitter": None if jitter is None else jitter.to_dict(),  # the ranges drawn, with p
         "history": history,
         "val_int8": v8,
         "data_s": data_s,

@@ -205,6 +205,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
     record = {
         "config": asdict(cfg),
         "preprocess": pre.to_dict(),
+        "jitter": None if jitter is None else jitter.to_dict(),  # the ranges drawn, with p
         "history": history,
         "test_mse_normalized": test_mse,
         "trivial_test_mse_normalized": float(np.mean(np.square(y_test - y_train.mean(axis=0)).sum(axis=1))),

@@ -12,7 +12,7 @@ import torch
 from perception.dataset import _CHUNK
 from perception.distill import DistillConfig, distill, distillation_set, gap_loss_fn
 from perception.fast_tier import FastTierNet, convert_fast_tier, load_fast_tier, prepare_qat
-from perception.models import build_slow
+from perception.models import build_slow, quantization_warnings_filtered
 from perception.pipeline import main as train_main
 from perception.pipeline import run
 from perception.predictor import Predictor
@@ -87,13 +87,15 @@ def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene, augment
     assert full is not None and [h["phase"] for h in full["history"]] == ["float", "qat"]
     assert {"mse_to_slow", "score_spearman", "score_headroom"} <= set(full["val_int8"])
     assert full["config"]["augment"] == augment
+    assert (full["jitter"] is None) == (augment == 0) and (not augment or full["jitter"]["p"] == augment)
     cfg = _cfg(tmp_path, "split", augment=augment)
     assert distill(cfg, teacher, pre, quiet=True, max_steps=4) is None  # stops in the QAT phase
     assert torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)["phase"] == "qat"
     resumed = distill(cfg, teacher, pre, quiet=True, resume=True)
     assert resumed is not None
-    a = torch.load(tmp_path / "full" / "fast_tier_int8.pt", weights_only=True)
-    b = torch.load(tmp_path / "split" / "fast_tier_int8.pt", weights_only=True)
+    with quantization_warnings_filtered():  # torch's own loader of quantized tensors warns (TypedStorage)
+        a = torch.load(tmp_path / "full" / "fast_tier_int8.pt", weights_only=True)
+        b = torch.load(tmp_path / "split" / "fast_tier_int8.pt", weights_only=True)
     for k, v in a.items():
         if isinstance(v, torch.Tensor) and v.is_floating_point():
             torch.testing.assert_close(v, b[k], rtol=1e-4, atol=1e-5)

@@ -26,6 +26,7 @@ def test_tiny_run_writes_weights_record_and_resumes_to_the_same_result(tmp_path,
     rec = json.loads((tmp_path / "full" / "training.json").read_text())
     assert rec["config"]["n_train"] == 64 and rec["preprocess"]["height"] == 32
     assert rec["config"]["augment"] == augment
+    assert (rec["jitter"] is None) == (augment == 0) and (not augment or rec["jitter"]["p"] == augment)
 
     cfg = _cfg(tmp_path, "split", augment=augment)
     assert train(cfg, quiet=True, max_steps=5) is None  # stops inside the second epoch
