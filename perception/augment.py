@@ -25,7 +25,9 @@ import torch
 import torchvision.transforms.v2.functional as TF
 from numpy.typing import NDArray
 
-__all__ = ["PhotometricJitter", "jittered_inputs"]
+from perception.preprocess import Preprocessor
+
+__all__ = ["PhotometricJitter", "training_batch"]
 
 
 @dataclass(frozen=True)
@@ -91,13 +93,15 @@ class PhotometricJitter:
         return out
 
 
-def jittered_inputs(jitter: PhotometricJitter, images: NDArray[np.uint8], mean: Sequence[float],
-                    std: Sequence[float], key: Sequence[int]) -> torch.Tensor:
-    """A training batch: ``images`` (``(n, H, W, 3)`` uint8) jittered with a generator seeded by ``key`` (a
-    run's seed and step: a resumed run draws the same), then standardized as
-    :meth:`perception.preprocess.Preprocessor.normalize` does; ``(n, 3, H, W)`` float32."""
+def training_batch(jitter: PhotometricJitter | None, images: NDArray[np.uint8], pre: Preprocessor,
+                   key: Sequence[int]) -> torch.Tensor:
+    """A training batch of ``images`` (``(n, H, W, 3)`` uint8) standardized as ``pre.normalize`` does,
+    ``(n, 3, H, W)`` float32; with a ``jitter``, jittered first by a generator seeded by ``key`` (a run's seed
+    and step: a resumed run draws the same). Both training stages build their batches here."""
+    if jitter is None:
+        return torch.from_numpy(pre.normalize(images))
     gen = torch.Generator().manual_seed(int(np.random.default_rng(list(key)).integers(2**62)))
     x01 = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
-    m = torch.tensor(mean, dtype=torch.float32)[:, None, None]
-    s = torch.tensor(std, dtype=torch.float32)[:, None, None]
+    m = torch.tensor(pre.mean, dtype=torch.float32)[:, None, None]
+    s = torch.tensor(pre.std, dtype=torch.float32)[:, None, None]
     return ((jitter(x01, gen) - m) / s).contiguous()

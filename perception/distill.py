@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
 
-from perception.augment import PhotometricJitter, jittered_inputs
+from perception.augment import PhotometricJitter, training_batch
 from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 from perception.preprocess import FAST_INPUT_SIZE, Preprocessor
@@ -312,8 +312,7 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         b = step % steps_per_epoch
         idx = np.sort(order[b * cfg.batch_size:(b + 1) * cfg.batch_size])
         model.train()
-        x = (torch.from_numpy(pre.normalize(x_train[idx])) if jitter is None
-             else jittered_inputs(jitter, x_train[idx], pre.mean, pre.std, (init_seed, step, 7)))
+        x = training_batch(jitter, x_train[idx], pre, (init_seed, step, 7))
         y_slow = y_train[idx]
         y, s = model.both(x, detach_gap=cfg.gap_weight == 0)
         err = (y - y_slow).square().sum(dim=1)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from perception.augment import PhotometricJitter, jittered_inputs
+from perception.augment import PhotometricJitter, training_batch
 from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.models import build_slow, predict_numpy
 from perception.preprocess import SLOW_INPUT_SIZE, Preprocessor
@@ -170,8 +170,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, quiet: bool = False,
         running = []
         for b in range(step % steps_per_epoch, steps_per_epoch):
             idx = np.sort(order[b * cfg.batch_size:(b + 1) * cfg.batch_size])
-            x = (torch.from_numpy(pre.normalize(x_train[idx])) if jitter is None
-                 else jittered_inputs(jitter, x_train[idx], pre.mean, pre.std, (cfg.seed, step, 7)))
+            x = training_batch(jitter, x_train[idx], pre, (cfg.seed, step, 7))
             y = torch.from_numpy(y_train[idx])
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(model(x), y)

@@ -1,7 +1,9 @@
+import numpy as np
 import pytest
 import torch
 
-from perception.augment import PhotometricJitter
+from perception.augment import PhotometricJitter, training_batch
+from perception.preprocess import Preprocessor
 
 
 def _batch(n=16, h=12, w=20):
@@ -46,3 +48,18 @@ def test_the_settings_are_checked_and_round_trip():
             PhotometricJitter(**bad)
     with pytest.raises(ValueError, match="batch"):
         PhotometricJitter()(torch.rand(3, 8, 8), torch.Generator())
+
+
+def test_a_training_batch_is_the_normalized_images_jittered_by_its_key_only():
+    images = np.random.default_rng(0).integers(0, 256, size=(8, 18, 32, 3), dtype=np.uint8)
+    pre = Preprocessor(height=18, width=32, mean=(0.4, 0.5, 0.6), std=(0.2, 0.25, 0.3))
+    clean = torch.from_numpy(pre.normalize(images))
+    torch.testing.assert_close(training_batch(None, images, pre, (0, 1, 7)), clean, rtol=0, atol=0)
+    # no image picked: the same standardization as the model's input contract, within float rounding
+    torch.testing.assert_close(training_batch(PhotometricJitter(p=0.0), images, pre, (0, 1, 7)), clean)
+    jitter = PhotometricJitter(p=1.0)
+    a = training_batch(jitter, images, pre, (0, 1, 7))
+    assert a.shape == clean.shape and a.dtype == torch.float32
+    torch.testing.assert_close(training_batch(jitter, images, pre, (0, 1, 7)), a, rtol=0, atol=0)
+    assert not torch.equal(training_batch(jitter, images, pre, (0, 2, 7)), a)
+    assert (a - clean).abs().flatten(1).amax(dim=1).min() > 0.01
