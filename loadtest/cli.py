@@ -257,7 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "was answered with an error.")
     fl.add_argument("--robots", type=_positive(int), default=20, help="simulated robots, one Zenoh session each")
     fl.add_argument("--rate", type=_positive(float), default=1.0, help="frames/s per robot (Poisson)")
-    fl.add_argument("--duration", type=_positive(float), default=60.0, help="seconds of streaming")
+    fl.add_argument("--duration", type=_positive(float), default=60.0,
+                    help="seconds of streaming (longer when the last fault recovers less than 15 s before the end)")
     fl.add_argument("--edges", type=_positive(int), default=2, help="edges in the fleet group")
     fl.add_argument("--replicas", type=_positive(int), default=2, help="cloud replicas on Ray Serve")
     fl.add_argument("--slow-every", type=int, default=2,

@@ -13,8 +13,11 @@
   asks for the slow model on every frame (so the cloud is busy), the others use the edge's selector.
 
 Faults, at fixed shares of the run: a Serve replica is killed (SIGKILL; Ray starts a new one), the router link
-is cut, and an edge is restarted (SIGTERM, then started again). The report gives per-robot latency and
-answered share, each edge's and each replica's answers, and for each fault the time to recover.
+is cut, and an edge is restarted (SIGTERM, then started again). Each waits for the one before it to recover
+(the replacement replica serving, the link redialled, the edge ready), and the robots stream until
+``RECOVERY_WINDOW_S`` after the last recovery even where that runs past ``duration_s``: a slow recovery (a
+loaded machine) lengthens the run rather than leaving a fault unobserved. The report gives per-robot latency
+and answered share, each edge's and each replica's answers, and for each fault the time to recover.
 
 A frame is *failed* when the edge answered it with an error; it is *lost* when no answer came (the router link
 was down, the robot's edge was leaving, or the edge's one-frame slot replaced it with a newer frame): Zenoh's
@@ -50,6 +53,9 @@ __all__ = ["FleetConfig", "TcpRelay", "format_fleet", "robot_names", "run_fleet"
 
 #: when each fault happens, as a share of the run's duration
 FAULT_AT = {"replica": 0.25, "link": 0.5, "edge": 0.65}
+#: seconds after a fault in which its cost to the robots is counted, and for which the robots go on streaming
+#: after the last fault has recovered
+RECOVERY_WINDOW_S = 15.0
 
 
 @dataclass(frozen=True)
@@ -295,19 +301,32 @@ def run_fleet(cfg: FleetConfig, out: str | Path, frames: Sequence[Frame]) -> dic
             def at(share: float) -> float:
                 return t0 + share * cfg.duration_s
 
+            # the streams end at t0 + duration_s, or a recovery window after the last fault's recovery if
+            # that is later (set when the faults are done)
+            end_at: list[float] = []
+
             def fault_thread() -> None:
                 try:
                     _faults(cfg, fl, frames[0], t0, at, events, replicas_before)
                 except Exception as exc:  # recorded: the report says which fault did not happen
                     events.append({"fault": "error", "t_s": time.perf_counter() - t0, "error": repr(exc)})
+                finally:
+                    last = time.perf_counter() + RECOVERY_WINDOW_S if cfg.faults else -math.inf
+                    end_at.append(max(t0 + cfg.duration_s, last))
+
+            def stop() -> bool:
+                return bool(end_at) and time.perf_counter() >= end_at[0]
+
+            # the arrivals are drawn for the longest run the faults' own timeouts allow; stop() ends it
+            longest = cfg.duration_s + _FAULT_TIMEOUTS_S + cfg.startup_timeout_s + RECOVERY_WINDOW_S
 
             faults = threading.Thread(target=fault_thread, name="faults", daemon=True)
 
             async def stream() -> list[list[Record]]:
                 faults.start()
                 return await asyncio.gather(*(
-                    run_zenoh_load(sessions[r], r, frames, Load.open(cfg.rate, duration=cfg.duration_s, seed=i),
-                                   run=r, t0=t0, answer_timeout=10.0,
+                    run_zenoh_load(sessions[r], r, frames, Load.open(cfg.rate, duration=longest, seed=i),
+                                   run=r, t0=t0, answer_timeout=10.0, stop=stop,
                                    params={"policy": "slow"} if cfg.slow_every and i % cfg.slow_every == 0 else {})
                     for i, r in enumerate(robots)))
 
@@ -322,6 +341,13 @@ def run_fleet(cfg: FleetConfig, out: str | Path, frames: Sequence[Frame]) -> dic
     write_json(report, out / "report.json")
     write_records_csv(out / "requests.csv", records)
     return report
+
+
+#: how long the fault thread waits for Ray's replacement replica, and for the router link's redial (the
+#: edge's restart waits up to ``startup_timeout_s``)
+_REPLACEMENT_TIMEOUT_S = 120.0
+_REDIAL_TIMEOUT_S = 60.0
+_FAULT_TIMEOUTS_S = 5.0 + _REPLACEMENT_TIMEOUT_S + _REDIAL_TIMEOUT_S
 
 
 def _faults(cfg: FleetConfig, fl: dict[str, Any], frame: Frame, t0: float, at: Any,
@@ -344,7 +370,7 @@ def _faults(cfg: FleetConfig, fl: dict[str, Any], frame: Frame, t0: float, at: A
     t_kill = time.perf_counter()
     os.kill(int(victim.rsplit("-", 1)[1]), signal.SIGKILL)
     new = None
-    while new is None and time.perf_counter() - t_kill < 120:
+    while new is None and time.perf_counter() - t_kill < _REPLACEMENT_TIMEOUT_S:
         r = _probe_replica(fl["cloud_url"], fl["token"], frame)
         if r is not None and r not in replicas_before:
             new = r
@@ -357,7 +383,7 @@ def _faults(cfg: FleetConfig, fl: dict[str, Any], frame: Frame, t0: float, at: A
     t_cut = time.perf_counter()
     cut = fl["relay"].cut()
     accepted = fl["relay"].accepted
-    while fl["relay"].accepted == accepted and time.perf_counter() - t_cut < 60:
+    while fl["relay"].accepted == accepted and time.perf_counter() - t_cut < _REDIAL_TIMEOUT_S:
         time.sleep(0.02)
     events.append({"fault": "link", "t_s": t_cut - t0, "connections_cut": cut,
                    "redial_s": None if fl["relay"].accepted == accepted else time.perf_counter() - t_cut})
@@ -431,10 +457,11 @@ def summarize(cfg: FleetConfig, records: Sequence[Record], events: Sequence[dict
 
 def _recovery(event: dict[str, Any], records: Sequence[Record], owners: dict[str, str | None],
               baseline_lost_per_robot_s: float) -> dict[str, Any]:
-    """What the fault did to the affected robots' streams: the frames lost, degraded and failed in the 15 s
-    after it (with the loss expected in 15 s without a fault, from the time before the first fault), and the
-    time to service restored: from the fault to the send time of the first frame after it that was answered
-    (for the replica's fault: answered by the cloud; for the edge's: by another edge)."""
+    """What the fault did to the affected robots' streams: the frames lost, degraded and failed in the
+    ``RECOVERY_WINDOW_S`` after it (with the loss expected in that time without a fault, from the time before
+    the first fault), and the time to service restored: from the fault to the send time of the first frame
+    after it that was answered (for the replica's fault: answered by the cloud; for the edge's: by another
+    edge)."""
     t = float(event["t_s"])
     kind = event["fault"]
     if kind == "edge":
@@ -442,11 +469,11 @@ def _recovery(event: dict[str, Any], records: Sequence[Record], owners: dict[str
     else:
         affected = {rec.run for rec in records}
     after = [r for r in records if r.run in affected and r.sent_s >= t]
-    window = [r for r in after if r.sent_s < t + 15.0]
+    window = [r for r in after if r.sent_s < t + RECOVERY_WINDOW_S]
     good = [r for r in after if r.status == 200 and not r.degraded
             and (kind != "replica" or r.model == "slow") and (kind != "edge" or r.edge != event["edge"])]
     out: dict[str, Any] = {"affected_robots": len(affected), "lost_15s": sum(1 for r in window if r.status == 0),
-                           "expected_lost_15s": baseline_lost_per_robot_s * 15.0 * len(affected),
+                           "expected_lost_15s": baseline_lost_per_robot_s * RECOVERY_WINDOW_S * len(affected),
                            "degraded_15s": sum(1 for r in window if r.status == 200 and r.degraded),
                            "failed_15s": sum(1 for r in window if r.status not in (0, 200)),
                            "restored_s": min((r.sent_s - t for r in good), default=None)}
@@ -476,8 +503,8 @@ def _fault_line(f: dict[str, Any]) -> str:
     else:
         return f"fault {kind} at {f['t_s']:.1f} s: {f.get('error')}"
     return (f"fault {kind} at {f['t_s']:.1f} s: {what}; {f['affected_robots']} robots served again after "
-            f"{_num(f['restored_s'], '.2f')} s; in the next 15 s {f['lost_15s']} lost (without a fault "
-            f"{f['expected_lost_15s']:.1f}), {f['degraded_15s']} degraded, {f['failed_15s']} failed")
+            f"{_num(f['restored_s'], '.2f')} s; in the next {RECOVERY_WINDOW_S:g} s {f['lost_15s']} lost "
+            f"(without a fault {f['expected_lost_15s']:.1f}), {f['degraded_15s']} degraded, {f['failed_15s']} failed")
 
 
 def format_fleet(report: dict[str, Any]) -> str:

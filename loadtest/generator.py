@@ -219,11 +219,16 @@ class _Run:
         return rec
 
 
-async def drive(load: Load, t0: float, one: Callable[[int, float], Coroutine[Any, Any, None]]) -> None:
+async def drive(load: Load, t0: float, one: Callable[[int, float], Coroutine[Any, Any, None]], *,
+                stop: Callable[[], bool] | None = None) -> None:
     """Call ``one(seq, scheduled_s)`` for every request of ``load``, times counted from ``t0``: open loop
     starts each call as a task at its Poisson arrival time and waits for all; closed loop runs
     ``concurrency`` workers that each await their call before taking the next ``seq``, until the count or
-    the duration is reached. Both transports (HTTP here, Zenoh in :mod:`loadtest.zenoh_load`) use it."""
+    the duration is reached, or until ``stop()`` (asked before each request) says so. Both transports (HTTP
+    here, Zenoh in :mod:`loadtest.zenoh_load`) use it."""
+    def stopped() -> bool:
+        return stop is not None and stop()
+
     if load.mode == "open":
         assert load.rate is not None
         arrivals = poisson_arrivals(load.rate, count=load.count, duration=load.duration, seed=load.seed)
@@ -232,6 +237,8 @@ async def drive(load: Load, t0: float, one: Callable[[int, float], Coroutine[Any
             delay = at - (time.perf_counter() - t0)
             if delay > 0:
                 await asyncio.sleep(delay)
+            if stopped():
+                break
             tasks.append(asyncio.create_task(one(seq, at)))
         await asyncio.gather(*tasks)
         return
@@ -242,7 +249,7 @@ async def drive(load: Load, t0: float, one: Callable[[int, float], Coroutine[Any
     async def worker() -> None:
         for seq in counter:
             now = time.perf_counter()
-            if now >= deadline:
+            if now >= deadline or stopped():
                 return
             await one(seq, now - t0)
 

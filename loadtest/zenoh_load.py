@@ -15,7 +15,7 @@ import contextlib
 import json
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from loadtest.generator import Load, Record, drive, parse_answer
@@ -29,10 +29,10 @@ UNANSWERED = "no answer: replaced by a newer frame in the edge's one-frame slot,
 
 async def run_zenoh_load(session: Any, robot: str, frames: Sequence[Frame], load: Load, *, run: str = "zenoh",
                          params: Mapping[str, str] | None = None, answer_timeout: float = 10.0,
-                         t0: float | None = None) -> list[Record]:
+                         t0: float | None = None, stop: Callable[[], bool] | None = None) -> list[Record]:
     """Publish ``frames`` under ``load`` on ``robot``'s frame key through ``session``; one record per frame.
     Times are counted from ``t0`` (``time.perf_counter()``; default: now), so that several robots driven
-    at once share one clock."""
+    at once share one clock; ``stop()``, if given, can end the load early (asked before each frame)."""
     if not frames:
         raise ValueError("no frames to send")
     p = dict(params or {})
@@ -96,7 +96,7 @@ async def run_zenoh_load(session: Any, robot: str, frames: Sequence[Frame], load
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(asyncio.shield(fut), answer_timeout)
 
-        await drive(load, start, one)
+        await drive(load, start, one, stop=stop)
         if futures:
             await asyncio.wait([f for _, f in futures], timeout=answer_timeout)
         for seq, fut in futures:

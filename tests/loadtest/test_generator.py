@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
-from loadtest.generator import Load, Record, parse_answer, poisson_arrivals, run_load
+from loadtest.generator import Load, Record, drive, parse_answer, poisson_arrivals, run_load
 from loadtest.stream import Frame
 
 FRAMES = [Frame(k, b"\x89PNG fake %d" % k, "image/png", (0.1 * k, -0.1 * k), "afternoon") for k in range(5)]
@@ -114,6 +114,23 @@ def test_a_duration_stops_the_run():
     assert 20 < len(recs) < 120
     recs = run(FakeEdge(), Load.open(50.0, duration=0.4, seed=2))
     assert all(r.scheduled_s < 0.4 for r in recs)
+
+
+@pytest.mark.parametrize("load", [Load.open(1000.0, count=500, seed=3), Load.closed(2, count=500)])
+def test_a_stop_condition_ends_the_load_before_its_bound(load):
+    started: list[int] = []
+
+    async def one(seq: int, scheduled: float) -> None:
+        started.append(seq)
+        await asyncio.sleep(0)
+
+    asyncio.run(drive(load, time.perf_counter(), one, stop=lambda: len(started) >= 7))
+    # asked before every request: nothing starts once it holds (a closed-loop worker already past the
+    # check when another request made it true may still start its own)
+    assert 7 <= len(started) <= 8 and sorted(started) == list(range(len(started)))
+    started.clear()
+    asyncio.run(drive(load, time.perf_counter(), one, stop=lambda: False))
+    assert len(started) == 500
 
 
 def test_failures_are_recorded_and_do_not_stop_the_run():
