@@ -12,6 +12,13 @@ default, 0.6 of the slow model's side) and learns two things from the slow model
   ``exp(s)``, a proper scoring rule whose minimizer is ``log E[e | x]``. The score's gradient reaches the trunk
   with weight ``gap_weight`` (0 detaches it), so the trunk learns features of difficulty, not only of pose.
 
+With two views (the frame and its mirror image) the answer is the views' mean. ``view_loss="answer"`` fits
+that mean to ``y_slow``, which leaves each view free to carry an offset that the other cancels (the shipped
+tier's views are each about 0.2 from the slow model in normalized MSE, their mean 0.004); ``"each"`` fits
+every view's answer to ``y_slow`` (the mean of their squared errors), so that each view is a model of the
+frame on its own and their disagreement is the spread of a two-member ensemble. The score ranks the
+answer's gap either way.
+
 Training runs in two phases: ``epochs`` in float, then ``qat_epochs`` quantization-aware (fake quantization
 in the trunk, observers and batch-norm statistics frozen for the last half), then the trunk is converted to
 int8. Every image is rendered once, resized for both models, and cached with the teacher's outputs in
@@ -45,7 +52,7 @@ from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 from perception.preprocess import FAST_INPUT_SIZE, Preprocessor
 from perception.train import progress_bar, warmup_cosine
 
-__all__ = ["DistillConfig", "distill", "distillation_set", "gap_loss_fn", "validate_fast_tier"]
+__all__ = ["DistillConfig", "distill", "distillation_set", "gap_loss_fn", "regression_loss", "validate_fast_tier"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +76,8 @@ class DistillConfig:
     rank_margin: float = 0.25
     hidden: int = 128
     views: int = 2
+    #: with two views, what the regression fits to the teacher: ``"answer"`` (the views' mean) or ``"each"``
+    view_loss: Literal["answer", "each"] = "answer"
     #: probability that a training image is photometrically jittered (:class:`perception.augment.PhotometricJitter`);
     #: its target stays the teacher's answer on the clean image
     augment: float = 0.0
@@ -92,6 +101,8 @@ class DistillConfig:
             raise ValueError(f"augment must be a probability in [0, 1], got {self.augment}")
         if self.gap_loss not in ("rank", "nll"):
             raise ValueError(f"gap_loss must be 'rank' or 'nll', got {self.gap_loss!r}")
+        if self.view_loss not in ("answer", "each"):
+            raise ValueError(f"view_loss must be 'answer' or 'each', got {self.view_loss!r}")
         if self.n_train < self.batch_size:
             raise ValueError("n_train must be at least one batch")
 
@@ -187,6 +198,18 @@ def gap_loss_fn(kind: str, s: torch.Tensor, e: torch.Tensor, margin: float) -> t
     mask = dt > margin
     rank = F.softplus(-ds[mask]).mean() if bool(mask.any()) else s.sum() * 0
     return rank + 0.05 * F.mse_loss(s, t)
+
+
+def regression_loss(model: FastTierNet, x: torch.Tensor, y_slow: torch.Tensor, view_loss: str, *,
+                    detach_gap: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The answer's squared gap to the teacher ``(n,)``, the regression loss to minimize and the gap score.
+
+    The loss is the mean gap of the answer (``view_loss="answer"``) or of every view's answer (``"each"``)."""
+    ys, s = model.both_views(x, detach_gap=detach_gap)
+    err = (ys.mean(dim=0) - y_slow).square().sum(dim=1)
+    if view_loss == "each":
+        return err, (ys - y_slow).square().sum(dim=2).mean(), s
+    return err, err.mean(), s
 
 
 def _outputs(model: FastTierNet, x: NDArray[np.uint8], pre: Preprocessor, batch: int = 256) -> NDArray[np.float32]:
@@ -314,9 +337,7 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         model.train()
         x = training_batch(jitter, x_train[idx], pre, (init_seed, step, 7))
         y_slow = y_train[idx]
-        y, s = model.both(x, detach_gap=cfg.gap_weight == 0)
-        err = (y - y_slow).square().sum(dim=1)
-        reg = err.mean()
+        err, reg, s = regression_loss(model, x, y_slow, cfg.view_loss, detach_gap=cfg.gap_weight == 0)
         gap = gap_loss_fn(cfg.gap_loss, s, err.detach(), cfg.rank_margin)
         loss = reg + cfg.gap_weight * gap if cfg.gap_weight > 0 else reg + gap
         opt.zero_grad(set_to_none=True)

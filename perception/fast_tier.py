@@ -85,6 +85,12 @@ class FastTierNet(nn.Module):
     def both(self, x: torch.Tensor, *, detach_gap: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """The answer ``(n, 2)`` and the gap score ``(n,)``; ``detach_gap`` keeps the score's gradient out of
         the trunk."""
+        y, s = self.both_views(x, detach_gap=detach_gap)
+        return y.mean(dim=0), s
+
+    def both_views(self, x: torch.Tensor, *, detach_gap: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every view's answer ``(views, n, 2)``, in the frame's orientation (the mirrored view's ``d`` and
+        ``theta`` negated back), and the gap score ``(n,)``. The answer of :meth:`both` is their mean."""
         n = x.shape[0]
         if self.views == 2:
             x = torch.cat([x, torch.flip(x, dims=[3])])
@@ -94,9 +100,11 @@ class FastTierNet(nn.Module):
         # the score also sees the answer: an extreme pose is itself a sign of a hard frame
         g = torch.cat([fg, y.detach()], dim=1)
         if self.views == 2:
-            y = 0.5 * (y[:n] - y[n:])
+            y = torch.stack([y[:n], -y[n:]])
             # the mirrored view's answer flipped back, so that the head compares like with like
             g = torch.cat([g[:n], torch.cat([g[n:, :512], -g[n:, 512:]], dim=1)], dim=1)
+        else:
+            y = y[None]
         return y, self.gap_head(g)[:, 0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -298,12 +298,13 @@ def _finetune_slow(cfg: FinetuneConfig, base_weights: Path, pre: Preprocessor, x
 def _finetune_fast(cfg: FinetuneConfig, base_weights: Path, fast_card: dict[str, Any], pre: Preprocessor,
                    x: NDArray[np.uint8], y_slow: NDArray[np.float32], out: Path,
                    quiet: bool) -> list[dict[str, Any]]:
-    from perception.distill import gap_loss_fn
+    from perception.distill import gap_loss_fn, regression_loss
     from perception.models import quantization_warnings_filtered
 
     tc = fast_card.get("training", {}).get("config", {})
     gap_loss, gap_weight = str(tc.get("gap_loss", "rank")), float(tc.get("gap_weight", 0.01))
     margin = float(tc.get("rank_margin", 0.25))
+    view_loss = str(tc.get("view_loss", "answer"))  # the tier's own training: its views keep their roles
     model = qat_from_int8(load_fast_tier(base_weights, hidden=int(fast_card.get("hidden", 128)),
                                          views=int(fast_card.get("views", 1))))
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.fast_lr,
@@ -327,9 +328,7 @@ def _finetune_fast(cfg: FinetuneConfig, base_weights: Path, fast_card: dict[str,
             idx = np.sort(order[b * cfg.batch_size:(b + 1) * cfg.batch_size])
             xb = torch.from_numpy(pre.normalize(_jitter(x[idx], rng, cfg.jitter)))
             with quantization_warnings_filtered():
-                yb, s = model.both(xb, detach_gap=gap_weight == 0)
-            err = (yb - target[idx]).square().sum(dim=1)
-            reg = err.mean()
+                err, reg, s = regression_loss(model, xb, target[idx], view_loss, detach_gap=gap_weight == 0)
             gap = gap_loss_fn(gap_loss, s, err.detach(), margin)
             loss = reg + gap_weight * gap if gap_weight > 0 else reg + gap
             opt.zero_grad(set_to_none=True)

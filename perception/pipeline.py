@@ -286,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--views", type=int, choices=[1, 2], default=f.views,
                    help="2: every frame is also seen mirrored (one batch of two); the answer is the views' mean "
                         "and the gap head reads both")
+    g.add_argument("--view-loss", choices=["answer", "each"], default=f.view_loss,
+                   help="with two views, what is fitted to the slow model: the views' mean (answer) or every "
+                        "view's answer (each: each view a model of the frame, their disagreement an ensemble's)")
     g.add_argument("--gap-loss", choices=["rank", "nll"], default=f.gap_loss, help="the gap head's loss")
     g.add_argument("--augment", type=float, default=f.augment, metavar="P",
                    help="probability that a training image is photometrically jittered (exposure, contrast, colour, "
@@ -354,8 +357,8 @@ def _main(args: argparse.Namespace) -> int:
         fast_cfg = DistillConfig(out=str(out / "fast"), n_train=args.fast_n_train, n_val=args.fast_n_val,
                                  epochs=args.fast_epochs, qat_epochs=args.qat_epochs,
                                  batch_size=args.fast_batch_size, lr=args.fast_lr, height=args.fast_height,
-                                 width=args.fast_width, views=args.views, gap_loss=args.gap_loss,
-                                 gap_weight=args.gap_weight, augment=args.augment,
+                                 width=args.fast_width, views=args.views, view_loss=args.view_loss,
+                                 gap_loss=args.gap_loss, gap_weight=args.gap_weight, augment=args.augment,
                                  seed=args.seed, threads=args.threads, workers=args.workers,
                                  checkpoint_every=args.checkpoint_every)
         if args.slow_from is not None and not (args.slow_from / "model_card.json").is_file():

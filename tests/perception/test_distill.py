@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from perception.dataset import _CHUNK
-from perception.distill import DistillConfig, distill, distillation_set, gap_loss_fn
+from perception.distill import DistillConfig, distill, distillation_set, gap_loss_fn, regression_loss
 from perception.fast_tier import FastTierNet, convert_fast_tier, load_fast_tier, prepare_qat
 from perception.models import build_slow, quantization_warnings_filtered
 from perception.pipeline import main as train_main
@@ -55,6 +55,48 @@ def test_two_views_answer_the_mean_of_a_frame_and_its_mirror():
         f = m.features(torch.cat([x, torch.flip(x, dims=[3])]))
         yy = m.head(f)
     torch.testing.assert_close(y, 0.5 * (yy[:3] - yy[3:]))
+
+
+def test_each_view_answers_in_the_frames_orientation_and_the_answer_is_their_mean():
+    torch.manual_seed(0)
+    m = FastTierNet(hidden=8, views=2).eval()
+    x = torch.randn(3, 3, 36, 64)
+    with torch.no_grad():
+        ys, s = m.both_views(x)
+        mirrored, _ = m.both_views(torch.flip(x, dims=[3]))
+        y, s1 = m.both(x)
+    assert ys.shape == (2, 3, 2)
+    # the mirror image's own view is the frame's mirrored view, and the other way round; each answers in its
+    # own frame's orientation, where d and theta change sign
+    torch.testing.assert_close(mirrored[0], -ys[1])
+    torch.testing.assert_close(mirrored[1], -ys[0])
+    torch.testing.assert_close(y, ys.mean(dim=0))
+    torch.testing.assert_close(s, s1)
+
+
+@pytest.mark.parametrize("views", [1, 2])
+def test_fitting_each_view_costs_at_least_the_answers_gap(views):
+    torch.manual_seed(0)
+    m = FastTierNet(hidden=8, views=views).eval()
+    x, y_slow = torch.randn(4, 3, 36, 64), 0.1 * torch.randn(4, 2)
+    with torch.no_grad():
+        err_a, reg_a, s_a = regression_loss(m, x, y_slow, "answer", detach_gap=False)
+        err_e, reg_e, s_e = regression_loss(m, x, y_slow, "each", detach_gap=False)
+        y, _ = m.both(x)
+    # both report the answer's gap and rank it with the same score; only what is minimized differs
+    torch.testing.assert_close(err_a, (y - y_slow).square().sum(dim=1))
+    torch.testing.assert_close(err_e, err_a)
+    torch.testing.assert_close(s_e, s_a)
+    torch.testing.assert_close(reg_a, err_a.mean())
+    if views == 1:
+        torch.testing.assert_close(reg_e, reg_a)
+    else:  # the mean of the views' squared errors bounds the squared error of their mean (Jensen)
+        assert reg_e.item() > reg_a.item()
+
+
+def test_the_view_loss_must_be_one_of_the_two():
+    with pytest.raises(ValueError, match="view_loss"):
+        DistillConfig(view_loss="mean")  # type: ignore[arg-type]
 
 
 def test_the_gap_losses_prefer_a_score_that_orders_the_gaps():
