@@ -234,9 +234,9 @@ async def drive(load: Load, t0: float, one: Callable[[int, float], Coroutine[Any
         arrivals = poisson_arrivals(load.rate, count=load.count, duration=load.duration, seed=load.seed)
         tasks: list[asyncio.Task[None]] = []
         for seq, at in enumerate(arrivals.tolist()):
-            delay = at - (time.perf_counter() - t0)
-            if delay > 0:
-                await asyncio.sleep(delay)
+            # always yield, even when behind schedule: the calls already started run up to their first await
+            # before the next one is made, so stop() sees them (and a late loop does not starve them)
+            await asyncio.sleep(max(0.0, at - (time.perf_counter() - t0)))
             if stopped():
                 break
             tasks.append(asyncio.create_task(one(seq, at)))

@@ -133,6 +133,20 @@ def test_a_stop_condition_ends_the_load_before_its_bound(load):
     assert len(started) == 500
 
 
+def test_an_open_loop_behind_schedule_still_lets_its_calls_start_before_it_asks_stop():
+    # every arrival is already due (a loop late by far more than the whole schedule): the stop condition
+    # must still see the calls made before it, not a burst of calls that have not run yet
+    started: list[int] = []
+
+    async def one(seq: int, scheduled: float) -> None:
+        started.append(seq)
+        await asyncio.sleep(0)
+
+    asyncio.run(drive(Load.open(1000.0, count=500, seed=3), time.perf_counter() - 3600.0, one,
+                      stop=lambda: len(started) >= 7))
+    assert started == list(range(7))
+
+
 def test_failures_are_recorded_and_do_not_stop_the_run():
     edge = FakeEdge(fail_every=3)
     recs = run(edge, Load.closed(1, count=9), params={"policy": "selector", "lam": "0.01"})
