@@ -17,7 +17,9 @@ that mean to ``y_slow``, which leaves each view free to carry an offset that the
 tier's views are each about 0.2 from the slow model in normalized MSE, their mean 0.004); ``"each"`` fits
 every view's answer to ``y_slow`` (the mean of their squared errors), so that each view is a model of the
 frame on its own and their disagreement is the spread of a two-member ensemble. The score ranks the
-answer's gap either way.
+answer's gap either way. ``condition_weights`` (for example ``{"night": 2.0}``) weighs a condition's frames
+in the regression loss (the batch's weighted mean), where the student and its teacher differ most; the
+score's loss is unweighted.
 
 Training runs in two phases: ``epochs`` in float, then ``qat_epochs`` quantization-aware (fake quantization
 in the trunk, observers and batch-norm statistics frozen for the last half), then the trunk is converted to
@@ -37,7 +39,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -50,9 +52,11 @@ from perception.augment import PhotometricJitter, training_batch
 from perception.dataset import chunk_bounds, render_chunks, render_resized
 from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 from perception.preprocess import FAST_INPUT_SIZE, Preprocessor
+from perception.runway import CONDITIONS
 from perception.train import progress_bar, warmup_cosine
 
-__all__ = ["DistillConfig", "distill", "distillation_set", "gap_loss_fn", "regression_loss", "validate_fast_tier"]
+__all__ = ["DistillConfig", "condition_weight", "distill", "distillation_set", "gap_loss_fn", "regression_loss",
+           "validate_fast_tier"]
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,9 @@ class DistillConfig:
     views: int = 2
     #: with two views, what the regression fits to the teacher: ``"answer"`` (the views' mean) or ``"each"``
     view_loss: Literal["answer", "each"] = "answer"
+    #: weight of each condition's frames in the regression loss (the batch's weighted mean; a condition not
+    #: named weighs 1): where the tier and its teacher differ most, for example ``{"night": 2.0}``
+    condition_weights: dict[str, float] = field(default_factory=dict)
     #: probability that a training image is photometrically jittered (:class:`perception.augment.PhotometricJitter`);
     #: its target stays the teacher's answer on the clean image
     augment: float = 0.0
@@ -105,6 +112,12 @@ class DistillConfig:
             raise ValueError(f"view_loss must be 'answer' or 'each', got {self.view_loss!r}")
         if self.n_train < self.batch_size:
             raise ValueError("n_train must be at least one batch")
+        unknown = sorted(set(self.condition_weights) - set(CONDITIONS))
+        if unknown:
+            raise ValueError(f"condition weights name unknown condition(s) {unknown}; known: {', '.join(CONDITIONS)}")
+        bad = {k: w for k, w in self.condition_weights.items() if not w > 0}
+        if bad:
+            raise ValueError(f"condition weights must be > 0, got {bad}")
 
 
 def distillation_set(
@@ -201,15 +214,35 @@ def gap_loss_fn(kind: str, s: torch.Tensor, e: torch.Tensor, margin: float) -> t
 
 
 def regression_loss(model: FastTierNet, x: torch.Tensor, y_slow: torch.Tensor, view_loss: str, *,
-                    detach_gap: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    detach_gap: bool, weight: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The answer's squared gap to the teacher ``(n,)``, the regression loss to minimize and the gap score.
 
-    The loss is the mean gap of the answer (``view_loss="answer"``) or of every view's answer (``"each"``)."""
+    The loss is the mean gap of the answer (``view_loss="answer"``) or of every view's answer (``"each"``);
+    with per-frame weights ``weight`` ``(n,)``, their weighted mean."""
     ys, s = model.both_views(x, detach_gap=detach_gap)
     err = (ys.mean(dim=0) - y_slow).square().sum(dim=1)
-    if view_loss == "each":
-        return err, (ys - y_slow).square().sum(dim=2).mean(), s
-    return err, err.mean(), s
+    per_frame = (ys - y_slow).square().sum(dim=2).mean(dim=0) if view_loss == "each" else err
+    if weight is None:
+        return err, per_frame.mean(), s
+    return err, (weight * per_frame).sum() / weight.sum(), s
+
+
+def condition_weight(conditions: NDArray[Any], weights: dict[str, float]) -> NDArray[np.float32]:
+    """Each frame's weight in the regression loss: its condition's in ``weights``, else 1.
+
+    Raises:
+        ValueError: ``weights`` names a condition that none of the frames has (a misspelt name would
+            otherwise weigh nothing, silently).
+    """
+    unknown = sorted(set(weights) - {str(c) for c in np.unique(conditions)})
+    if unknown:
+        raise ValueError(f"condition weights name {unknown}, which no training frame has "
+                         f"(they have {sorted(str(c) for c in np.unique(conditions))})")
+    w = np.ones(len(conditions), np.float32)
+    for name, value in weights.items():
+        w[conditions == name] = value
+    return w
 
 
 def _outputs(model: FastTierNet, x: NDArray[np.uint8], pre: Preprocessor, batch: int = 256) -> NDArray[np.float32]:
@@ -314,6 +347,8 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         tmp.replace(ckpt_path)
 
     x_train, y_train = train["x"], torch.from_numpy(train["y_slow"])
+    w_train = (torch.from_numpy(condition_weight(train["condition"], cfg.condition_weights))
+               if cfg.condition_weights else None)
     jitter = PhotometricJitter(p=cfg.augment) if cfg.augment > 0 else None
 
     stop_at = total if max_steps is None else min(total, step + max_steps)
@@ -337,7 +372,8 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
         model.train()
         x = training_batch(jitter, x_train[idx], pre, (init_seed, step, 7))
         y_slow = y_train[idx]
-        err, reg, s = regression_loss(model, x, y_slow, cfg.view_loss, detach_gap=cfg.gap_weight == 0)
+        err, reg, s = regression_loss(model, x, y_slow, cfg.view_loss, detach_gap=cfg.gap_weight == 0,
+                                      weight=None if w_train is None else w_train[idx])
         gap = gap_loss_fn(cfg.gap_loss, s, err.detach(), cfg.rank_margin)
         loss = reg + cfg.gap_weight * gap if cfg.gap_weight > 0 else reg + gap
         opt.zero_grad(set_to_none=True)

@@ -289,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--view-loss", choices=["answer", "each"], default=f.view_loss,
                    help="with two views, what is fitted to the slow model: the views' mean (answer) or every "
                         "view's answer (each: each view a model of the frame, their disagreement an ensemble's)")
+    g.add_argument("--condition-weight", action="append", default=[], metavar="CONDITION=W",
+                   help="weight of a condition's frames in the regression loss (repeatable; others weigh 1), "
+                        "for example night=2")
     g.add_argument("--gap-loss", choices=["rank", "nll"], default=f.gap_loss, help="the gap head's loss")
     g.add_argument("--augment", type=float, default=f.augment, metavar="P",
                    help="probability that a training image is photometrically jittered (exposure, contrast, colour, "
@@ -319,6 +322,24 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--ft-cal-synthetic", type=int, default=ft.cal_synthetic,
                    help="how many generated calibration images are then added")
     return p
+
+
+def parse_condition_weights(items: Sequence[str]) -> dict[str, float]:
+    """``["night=2", ...]`` as ``{"night": 2.0}``; a malformed item or a condition named twice is an error."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        try:
+            weight = float(value)
+        except ValueError:
+            weight = float("nan")
+        if not sep or not name or weight != weight:
+            raise ValueError(f"--condition-weight {item!r}: expected CONDITION=W, for example night=2")
+        if name in out:
+            raise ValueError(f"--condition-weight: {name!r} is given twice")
+        out[name] = weight
+    return out
 
 
 class Terminated(BaseException):
@@ -358,6 +379,7 @@ def _main(args: argparse.Namespace) -> int:
                                  epochs=args.fast_epochs, qat_epochs=args.qat_epochs,
                                  batch_size=args.fast_batch_size, lr=args.fast_lr, height=args.fast_height,
                                  width=args.fast_width, views=args.views, view_loss=args.view_loss,
+                                 condition_weights=parse_condition_weights(args.condition_weight),
                                  gap_loss=args.gap_loss, gap_weight=args.gap_weight, augment=args.augment,
                                  seed=args.seed, threads=args.threads, workers=args.workers,
                                  checkpoint_every=args.checkpoint_every)

@@ -10,7 +10,14 @@ import pytest
 import torch
 
 from perception.dataset import _CHUNK
-from perception.distill import DistillConfig, distill, distillation_set, gap_loss_fn, regression_loss
+from perception.distill import (
+    DistillConfig,
+    condition_weight,
+    distill,
+    distillation_set,
+    gap_loss_fn,
+    regression_loss,
+)
 from perception.fast_tier import FastTierNet, convert_fast_tier, load_fast_tier, prepare_qat
 from perception.models import build_slow, quantization_warnings_filtered
 from perception.pipeline import main as train_main
@@ -94,6 +101,37 @@ def test_fitting_each_view_costs_at_least_the_answers_gap(views):
         assert reg_e.item() > reg_a.item()
 
 
+@pytest.mark.parametrize("view_loss", ["answer", "each"])
+def test_frame_weights_make_the_loss_a_weighted_mean_of_the_frames_losses(view_loss):
+    torch.manual_seed(0)
+    m = FastTierNet(hidden=8, views=2).eval()
+    x, y_slow = torch.randn(4, 3, 36, 64), 0.1 * torch.randn(4, 2)
+    with torch.no_grad():
+        err, reg, _ = regression_loss(m, x, y_slow, view_loss, detach_gap=False)
+        _, reg_ones, _ = regression_loss(m, x, y_slow, view_loss, detach_gap=False, weight=torch.full((4,), 3.0))
+        # frame by frame, the loss each frame contributes alone
+        alone = torch.stack([regression_loss(m, x[i:i + 1], y_slow[i:i + 1], view_loss, detach_gap=False)[1]
+                             for i in range(4)])
+        w = torch.tensor([2.0, 1.0, 1.0, 0.5])
+        _, reg_w, _ = regression_loss(m, x, y_slow, view_loss, detach_gap=False, weight=w)
+    torch.testing.assert_close(reg_ones, reg)  # equal weights, whatever their scale, change nothing
+    torch.testing.assert_close(reg, alone.mean())
+    torch.testing.assert_close(reg_w, (w * alone).sum() / w.sum())
+    assert err.shape == (4,)
+
+
+def test_a_frames_weight_is_its_conditions_and_a_weight_must_name_a_condition_of_the_frames():
+    conditions = np.array(["morning", "night", "overcast", "night"])
+    np.testing.assert_array_equal(condition_weight(conditions, {"night": 2.0}), [1.0, 2.0, 1.0, 2.0])
+    np.testing.assert_array_equal(condition_weight(conditions, {}), [1.0] * 4)
+    with pytest.raises(ValueError, match="no training frame has"):
+        condition_weight(conditions, {"afternoon": 2.0})
+    with pytest.raises(ValueError, match="unknown condition"):
+        DistillConfig(condition_weights={"nigth": 2.0})
+    with pytest.raises(ValueError, match="must be > 0"):
+        DistillConfig(condition_weights={"night": 0.0})
+
+
 def test_the_view_loss_must_be_one_of_the_two():
     with pytest.raises(ValueError, match="view_loss"):
         DistillConfig(view_loss="mean")  # type: ignore[arg-type]
@@ -121,16 +159,18 @@ def _cfg(tmp_path, name, **kw):
     return DistillConfig(**(base | kw))
 
 
-@pytest.mark.parametrize("augment", [0.0, 0.5])
-def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene, augment):
-    """Also with photometric jitter: its draws are seeded by the step, so a resumed run jitters the same."""
+@pytest.mark.parametrize(("augment", "weights"), [(0.0, {}), (0.5, {}), (0.0, {"night": 2.0})],
+                         ids=["plain", "jitter", "night-weighted"])
+def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene, augment, weights):
+    """Also with photometric jitter (its draws are seeded by the step, so a resumed run jitters the same) and
+    with a condition weighted (the weights survive the checkpoint's configuration)."""
     teacher, pre = _teacher(tmp_path)
-    full = distill(_cfg(tmp_path, "full", augment=augment), teacher, pre, quiet=True)
+    full = distill(_cfg(tmp_path, "full", augment=augment, condition_weights=weights), teacher, pre, quiet=True)
     assert full is not None and [h["phase"] for h in full["history"]] == ["float", "qat"]
     assert {"mse_to_slow", "score_spearman", "score_headroom"} <= set(full["val_int8"])
-    assert full["config"]["augment"] == augment
+    assert full["config"]["augment"] == augment and full["config"]["condition_weights"] == weights
     assert (full["jitter"] is None) == (augment == 0) and (not augment or full["jitter"]["p"] == augment)
-    cfg = _cfg(tmp_path, "split", augment=augment)
+    cfg = _cfg(tmp_path, "split", augment=augment, condition_weights=weights)
     assert distill(cfg, teacher, pre, quiet=True, max_steps=4) is None  # stops in the QAT phase
     assert torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)["phase"] == "qat"
     resumed = distill(cfg, teacher, pre, quiet=True, resume=True)
@@ -141,8 +181,14 @@ def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene, augment
     for k, v in a.items():
         if isinstance(v, torch.Tensor) and v.is_floating_point():
             torch.testing.assert_close(v, b[k], rtol=1e-4, atol=1e-5)
+    if weights:  # the weights reach the training: without them the same run ends elsewhere
+        assert distill(_cfg(tmp_path, "plain", augment=augment), teacher, pre, quiet=True) is not None
+        with quantization_warnings_filtered():
+            c = torch.load(tmp_path / "plain" / "fast_tier_int8.pt", weights_only=True)
+        assert not torch.allclose(a["head.weight"], c["head.weight"])
     with pytest.raises(ValueError, match="another configuration"):
-        distill(_cfg(tmp_path, "split", augment=augment, lr=1e-4), teacher, pre, quiet=True, resume=True)
+        distill(_cfg(tmp_path, "split", augment=augment, condition_weights=weights, lr=1e-4), teacher, pre,
+                quiet=True, resume=True)
     with pytest.raises(ValueError, match="gap_loss"):
         _cfg(tmp_path, "x", gap_loss="mse")
     with pytest.raises(ValueError, match="augment"):
@@ -246,6 +292,13 @@ def test_the_command_refuses_bad_arguments(tmp_path, capsys):
     for flag in ("--slow-augment", "--augment"):
         assert train_main(["--out", str(tmp_path / "x"), flag, "1.5"]) == 2
         assert "augment must be a probability" in capsys.readouterr().err
+    for item, message in (("night", "expected CONDITION=W"), ("night=much", "expected CONDITION=W"),
+                          ("dusk=2", "unknown condition"), ("night=-1", "must be > 0")):
+        assert train_main(["--out", str(tmp_path / "x"), "--condition-weight", item]) == 2
+        assert message in capsys.readouterr().err
+    assert train_main(["--out", str(tmp_path / "x"), "--condition-weight", "night=2",
+                       "--condition-weight", "night=3"]) == 2
+    assert "given twice" in capsys.readouterr().err
 
 
 def test_cached_arrays_makes_its_folder_and_reuses_what_it_wrote(tmp_path):
