@@ -53,9 +53,14 @@ def test_the_int8_fast_tier_round_trips_through_its_state_dict(tmp_path, views):
     assert isinstance(back.head, torch.nn.Linear) and isinstance(back.gap_head[0], torch.nn.Linear)
 
 
-def test_two_views_answer_the_mean_of_a_frame_and_its_mirror():
+def _small_tier(views: int) -> FastTierNet:
+    """A float fast tier with a small gap head, the same weights every call, in eval mode."""
     torch.manual_seed(0)
-    m = FastTierNet(hidden=8, views=2).eval()
+    return FastTierNet(hidden=8, views=views).eval()
+
+
+def test_two_views_answer_the_mean_of_a_frame_and_its_mirror():
+    m = _small_tier(views=2)
     x = torch.randn(3, 3, 36, 64)
     with torch.no_grad():
         y, _ = m.both(x)
@@ -65,8 +70,7 @@ def test_two_views_answer_the_mean_of_a_frame_and_its_mirror():
 
 
 def test_each_view_answers_in_the_frames_orientation_and_the_answer_is_their_mean():
-    torch.manual_seed(0)
-    m = FastTierNet(hidden=8, views=2).eval()
+    m = _small_tier(views=2)
     x = torch.randn(3, 3, 36, 64)
     with torch.no_grad():
         ys, s = m.both_views(x)
@@ -83,8 +87,7 @@ def test_each_view_answers_in_the_frames_orientation_and_the_answer_is_their_mea
 
 @pytest.mark.parametrize("views", [1, 2])
 def test_fitting_each_view_costs_at_least_the_answers_gap(views):
-    torch.manual_seed(0)
-    m = FastTierNet(hidden=8, views=views).eval()
+    m = _small_tier(views)
     x, y_slow = torch.randn(4, 3, 36, 64), 0.1 * torch.randn(4, 2)
     with torch.no_grad():
         err_a, reg_a, s_a = regression_loss(m, x, y_slow, "answer", detach_gap=False)
@@ -103,8 +106,7 @@ def test_fitting_each_view_costs_at_least_the_answers_gap(views):
 
 @pytest.mark.parametrize("view_loss", ["answer", "each"])
 def test_frame_weights_make_the_loss_a_weighted_mean_of_the_frames_losses(view_loss):
-    torch.manual_seed(0)
-    m = FastTierNet(hidden=8, views=2).eval()
+    m = _small_tier(views=2)
     x, y_slow = torch.randn(4, 3, 36, 64), 0.1 * torch.randn(4, 2)
     with torch.no_grad():
         err, reg, _ = regression_loss(m, x, y_slow, view_loss, detach_gap=False)
