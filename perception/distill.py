@@ -235,10 +235,10 @@ def condition_weight(conditions: NDArray[Any], weights: dict[str, float]) -> NDA
         ValueError: ``weights`` names a condition that none of the frames has (a misspelt name would
             otherwise weigh nothing, silently).
     """
-    unknown = sorted(set(weights) - {str(c) for c in np.unique(conditions)})
+    present = sorted(str(c) for c in np.unique(conditions))
+    unknown = sorted(set(weights) - set(present))
     if unknown:
-        raise ValueError(f"condition weights name {unknown}, which no training frame has "
-                         f"(they have {sorted(str(c) for c in np.unique(conditions))})")
+        raise ValueError(f"condition weights name {unknown}, which no training frame has (they have {present})")
     w = np.ones(len(conditions), np.float32)
     for name, value in weights.items():
         w[conditions == name] = value

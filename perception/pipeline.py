@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import signal
 import sys
@@ -330,12 +331,13 @@ def parse_condition_weights(items: Sequence[str]) -> dict[str, float]:
     for item in items:
         name, sep, value = item.partition("=")
         name = name.strip()
+        malformed = ValueError(f"--condition-weight {item!r}: expected CONDITION=W, for example night=2")
         try:
             weight = float(value)
         except ValueError:
-            weight = float("nan")
-        if not sep or not name or weight != weight:
-            raise ValueError(f"--condition-weight {item!r}: expected CONDITION=W, for example night=2")
+            raise malformed from None
+        if not sep or not name or math.isnan(weight):
+            raise malformed
         if name in out:
             raise ValueError(f"--condition-weight: {name!r} is given twice")
         out[name] = weight
