@@ -35,6 +35,7 @@ calibration split; the selector's calibration uses another, disjoint range (see 
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import sys
 import time
@@ -115,9 +116,9 @@ class DistillConfig:
         unknown = sorted(set(self.condition_weights) - set(CONDITIONS))
         if unknown:
             raise ValueError(f"condition weights name unknown condition(s) {unknown}; known: {', '.join(CONDITIONS)}")
-        bad = {k: w for k, w in self.condition_weights.items() if not w > 0}
+        bad = {k: w for k, w in self.condition_weights.items() if not (w > 0 and math.isfinite(w))}
         if bad:
-            raise ValueError(f"condition weights must be > 0, got {bad}")
+            raise ValueError(f"condition weights must be finite and > 0, got {bad}")
 
 
 def distillation_set(

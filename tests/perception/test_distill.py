@@ -130,8 +130,9 @@ def test_a_frames_weight_is_its_conditions_and_a_weight_must_name_a_condition_of
         condition_weight(conditions, {"afternoon": 2.0})
     with pytest.raises(ValueError, match="unknown condition"):
         DistillConfig(condition_weights={"nigth": 2.0})
-    with pytest.raises(ValueError, match="must be > 0"):
-        DistillConfig(condition_weights={"night": 0.0})
+    for weight in (0.0, -1.0, float("inf")):
+        with pytest.raises(ValueError, match="must be finite and > 0"):
+            DistillConfig(condition_weights={"night": weight})
 
 
 def test_the_view_loss_must_be_one_of_the_two():
@@ -295,7 +296,8 @@ def test_the_command_refuses_bad_arguments(tmp_path, capsys):
         assert train_main(["--out", str(tmp_path / "x"), flag, "1.5"]) == 2
         assert "augment must be a probability" in capsys.readouterr().err
     for item, message in (("night", "expected CONDITION=W"), ("night=much", "expected CONDITION=W"),
-                          ("dusk=2", "unknown condition"), ("night=-1", "must be > 0")):
+                          ("dusk=2", "unknown condition"), ("night=-1", "must be finite and > 0"),
+                          ("night=inf", "must be finite and > 0")):
         assert train_main(["--out", str(tmp_path / "x"), "--condition-weight", item]) == 2
         assert message in capsys.readouterr().err
     assert train_main(["--out", str(tmp_path / "x"), "--condition-weight", "night=2",
