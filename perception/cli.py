@@ -250,7 +250,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0,
                  engines: Sequence[str] = ("auto",)) -> dict[str, Any]:
     """The two tiers side by side in one process with the same threads: batch-1 latency of the model (every
-    head included; the fast tier also with its mirror pass, the two views as one batch of two), batch-8
+    head included; the fast tier with all its views as one batch, a one-view tier also with a mirror pass), batch-8
     throughput. The fast tier runs under each quantized engine of ``engines`` (the first is ``fast``, the
     others ``fast@ENGINE``, each with its answers' largest difference from the first's on the same frames)."""
     import torch
@@ -274,7 +274,8 @@ def bench_models(assets: Path, threads: int, repeats: int, seed: int = 0,
     if views == 1:  # a fast tier that sees one view: what a mirror pass (a batch of two) would add
         cases["fast+mirror"] = (preds["fast"], np.ascontiguousarray(
             np.concatenate([xs["fast"][:1], xs["fast"][:1, :, :, ::-1]])))
-    res: dict[str, Any] = {"threads": threads, "repeats": repeats, "fast_views": views, "engines": names,
+    res: dict[str, Any] = {"threads": threads, "repeats": repeats, "fast_views": views,
+                           "fast_view_kinds": list(preds["fast"].view_kinds), "engines": names,
                            "input": {k: list(xs[k].shape[1:]) for k in ("slow", "fast")}, "models": {}}
     ref = preds["fast"].infer_tensor(xs["fast"])
     res["engine_differences"] = {}
@@ -368,8 +369,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
               f"from {res['engines'][0]}'s by up to {d['max_d_m']:.3f} m, {d['max_theta_deg']:.3f} deg, score "
               f"{d['max_score']:.4f} ({d['frames']} frames; the model card and the selector's table are "
               f"{QUANT_ENGINE}'s)")
-    views = ("its two views (the frame and its mirror image, one batch of two) and both heads included"
-             if res["fast_views"] == 2 else
+    kinds = res.get("fast_view_kinds") or (["frame", "mirror"] if res["fast_views"] == 2 else ["frame"])
+    views = (f"its {len(kinds)} views ({', '.join(kinds)}; one batch of {len(kinds)}) and both heads included"
+             if len(kinds) > 1 else
              f"one view; with a mirror pass x{res.get('fast_mirror_over_slow_latency', float('nan')):.2f}")
     print(f"fast / slow: latency x{res['fast_over_slow_latency']:.2f} ({100 * res['fast_faster_by']:.1f}% faster; "
           f"paper: 47.21%; {views}); throughput x{res['fast_over_slow_throughput']:.2f}")
@@ -445,9 +447,9 @@ def cmd_gap_analysis(args: argparse.Namespace) -> int:
                                                                                       threads=args.threads)
     print(f"rendering {args.n} {args.split}-split images from {args.start} and running both tiers ...",
           file=sys.stderr)
-    # a fast tier with two views already answers with the mean of the frame and its mirror image: a mirror
-    # pass would see the same two views and agree with it exactly
-    mirror = not args.no_mirror and fast.views == 1
+    # a fast tier with a mirror view already answers with the mean of the frame's and its mirror image's: a
+    # mirror pass would see the same views and agree with it exactly
+    mirror = not args.no_mirror and "mirror" not in fast.view_kinds
     pairs = paired_outputs(fast, slow, args.split, args.start, args.n, seed=args.seed, mirror=mirror)
     res = analyze(pairs)
     res |= {"split": args.split, "start": args.start, "seed": args.seed, "fast": fast.identity, "slow": slow.identity}

@@ -12,7 +12,8 @@ default, 0.6 of the slow model's side) and learns two things from the slow model
   ``exp(s)``, a proper scoring rule whose minimizer is ``log E[e | x]``. The score's gradient reaches the trunk
   with weight ``gap_weight`` (0 detaches it), so the trunk learns features of difficulty, not only of pose.
 
-With two views (the frame and its mirror image) the answer is the views' mean. ``view_loss="answer"`` fits
+With several views (the frame and its mirror image by default; ``views`` names them, see
+:func:`perception.fast_tier.view_kinds`) the answer is the views' mean. ``view_loss="answer"`` fits
 that mean to ``y_slow``, which leaves each view free to carry an offset that the other cancels (the shipped
 tier's views are each about 0.2 from the slow model in normalized MSE, their mean 0.004); ``"each"`` fits
 every view's answer to ``y_slow`` (the mean of their squared errors), so that each view is a model of the
@@ -51,7 +52,7 @@ from numpy.typing import NDArray
 
 from perception.augment import PhotometricJitter, training_batch
 from perception.dataset import chunk_bounds, render_chunks, render_resized
-from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
+from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat, view_kinds
 from perception.preprocess import FAST_INPUT_SIZE, Preprocessor
 from perception.runway import CONDITIONS
 from perception.train import progress_bar, warmup_cosine
@@ -80,8 +81,9 @@ class DistillConfig:
     gap_weight: float = 0.01
     rank_margin: float = 0.25
     hidden: int = 128
-    views: int = 2
-    #: with two views, what the regression fits to the teacher: ``"answer"`` (the views' mean) or ``"each"``
+    #: the views of every frame (:func:`perception.fast_tier.view_kinds`; a count 1 or 2 is read as before)
+    views: tuple[str, ...] = ("frame", "mirror")
+    #: with several views, what the regression fits to the teacher: ``"answer"`` (the views' mean) or ``"each"``
     view_loss: Literal["answer", "each"] = "answer"
     #: weight of each condition's frames in the regression loss (the batch's weighted mean; a condition not
     #: named weighs 1): where the tier and its teacher differ most, for example ``{"night": 2.0}``
@@ -103,8 +105,7 @@ class DistillConfig:
             raise ValueError("qat_epochs, train_start and val_start must be >= 0")
         if not (self.lr > 0 and self.qat_lr > 0 and self.weight_decay >= 0 and self.gap_weight >= 0):
             raise ValueError("lr and qat_lr must be > 0; weight_decay and gap_weight >= 0")
-        if self.views not in (1, 2):
-            raise ValueError("views must be 1 or 2")
+        object.__setattr__(self, "views", view_kinds(self.views))  # frozen: normalized once, here
         if not 0.0 <= self.augment <= 1.0:
             raise ValueError(f"augment must be a probability in [0, 1], got {self.augment}")
         if self.gap_loss not in ("rank", "nll"):
@@ -306,7 +307,7 @@ def distill(cfg: DistillConfig, teacher_path: str | Path, teacher_pre: Preproces
 
     init_seed = cfg.seed if cfg.init_seed is None else cfg.init_seed  # data stay those of ``seed``
     torch.manual_seed(init_seed)
-    model = FastTierNet(cfg.hidden, cfg.views)
+    model = FastTierNet(cfg.hidden, cfg.views, mean=pre.mean, std=pre.std)
     steps_per_epoch = cfg.n_train // cfg.batch_size
     float_steps = steps_per_epoch * cfg.epochs
     total = float_steps + steps_per_epoch * cfg.qat_epochs

@@ -8,7 +8,13 @@ float heads on its pooled features:
   ``log E[L(y_fast, y_slow) | x]``; only its order matters, since the selector maps it to an expected gap with
   an isotonic table fitted on held-out pairs).
 
-Its forward pass returns ``(n, 3)``: the two regression outputs and the score. The trunk is trained
+Its forward pass returns ``(n, 3)``: the two regression outputs and the score.
+
+A tier may see every frame in several *views* (:data:`VIEW_KINDS`), all as one batch through the trunk: the
+frame itself, its mirror image (``"mirror"``; its answer is negated back, since mirroring negates ``d`` and
+``theta``) and a photometric copy (``"gamma"``: the pixels in [0, 1] raised to :data:`GAMMA`, which darkens the
+mid-tones as dusk does; the pose, so the answer, is unchanged). The answer is the views' mean; the gap head
+reads every view's features and answer, so their disagreement is among its inputs. The trunk is trained
 quantization-aware (``torch.ao`` eager QAT, ``x86`` engine) and converted to int8; both heads stay in float
 behind a ``DeQuantStub`` (a 512-wide linear layer costs nothing next to the convolutions, and keeping the
 output layer in float removes the 0.0156 output grid an int8 ``fc`` imposes).
@@ -19,6 +25,7 @@ output layer in float removes the 0.0156 output grid an int8 ``fc`` imposes).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,14 +37,18 @@ from torchvision.models import quantization as tvq
 from perception.engines import QUANT_ENGINE, quant_engine
 from perception.errors import ArtifactError
 from perception.models import quantization_warnings_filtered
+from perception.preprocess import DEFAULT_MEAN, DEFAULT_STD
 
 __all__ = [
     "FAST_TIER_OUTPUTS",
+    "GAMMA",
     "GAP_SCORE",
+    "VIEW_KINDS",
     "FastTierNet",
     "convert_fast_tier",
     "load_fast_tier",
     "prepare_qat",
+    "view_kinds",
 ]
 
 #: Columns of the fast tier's output: the normalized regression, then the gap score.
@@ -46,19 +57,59 @@ FAST_TIER_OUTPUTS = ("d", "theta", "gap_score")
 GAP_SCORE = "gap_head"
 
 
+#: The views a tier can see of a frame: the frame, its mirror image, a gamma-darkened copy.
+VIEW_KINDS = ("frame", "mirror", "gamma")
+#: The exponent of the ``"gamma"`` view, on pixels in [0, 1].
+GAMMA = 1.4
+
+
+def view_kinds(spec: int | str | Sequence[str]) -> tuple[str, ...]:
+    """The views named by ``spec``: ``1`` (the frame), ``2`` (the frame and its mirror image, as model cards and
+    training records before named views say), ``"frame,mirror,gamma"`` or a sequence of names.
+
+    Raises:
+        ValueError: an unknown or repeated name, or a first view that is not ``"frame"``.
+    """
+    if isinstance(spec, bool):
+        raise ValueError(f"views: not a view count or names: {spec!r}")
+    if isinstance(spec, int):
+        if spec not in (1, 2):
+            raise ValueError(f"views: a count must be 1 or 2 (the frame, and its mirror), got {spec}; "
+                             f"name the views for more ({', '.join(VIEW_KINDS)})")
+        return VIEW_KINDS[:spec]
+    if isinstance(spec, str):
+        spec = spec.strip()
+        if spec.isdigit():
+            return view_kinds(int(spec))
+        spec = [v.strip() for v in spec.split(",")]
+    kinds = tuple(str(v) for v in spec)
+    unknown = [v for v in kinds if v not in VIEW_KINDS]
+    if unknown:
+        raise ValueError(f"views: unknown view(s) {unknown}; known: {', '.join(VIEW_KINDS)}")
+    if len(set(kinds)) != len(kinds):
+        raise ValueError(f"views: a view is named twice in {list(kinds)}")
+    if not kinds or kinds[0] != "frame":
+        raise ValueError(f"views: the first view must be 'frame' (the frame as it is), got {list(kinds)}")
+    return kinds
+
+
 class FastTierNet(nn.Module):
     """ResNet-18 trunk (quantizable) + float regression head + float gap head.
 
-    With ``views=2`` every frame is also seen mirrored (one batch of two through the trunk): the answer is the
-    mean of the two views' answers (mirroring negates ``d`` and ``theta``), and the gap head reads both views'
-    features and answers, so their disagreement is among its inputs.
+    ``views`` (see :func:`view_kinds`): with more than the frame, every frame is also seen in the other views
+    (one batch through the trunk): the answer is the mean of the views' answers in the frame's orientation,
+    and the gap head reads all the views' features and answers. A ``"gamma"`` view works on pixels, so the
+    network holds the input normalization ``mean`` and ``std`` (the preprocessor's, per channel) as buffers of
+    its state dict.
     """
 
-    def __init__(self, hidden: int = 128, views: int = 1) -> None:
+    def __init__(self, hidden: int = 128, views: int | str | Sequence[str] = 1, *,
+                 mean: Sequence[float] = DEFAULT_MEAN, std: Sequence[float] = DEFAULT_STD) -> None:
         super().__init__()
-        if views not in (1, 2):
-            raise ValueError("views must be 1 or 2")
-        self.views = views
+        #: the views' names, the frame first
+        self.view_kinds = view_kinds(views)
+        #: how many views of a frame go through the trunk
+        self.views = len(self.view_kinds)
         with quantization_warnings_filtered():
             base = tvq.resnet18(weights=None, quantize=False, num_classes=2)
         self.quant = QuantStub()
@@ -67,9 +118,30 @@ class FastTierNet(nn.Module):
         self.avgpool = base.avgpool
         self.dequant = DeQuantStub()
         self.head = nn.Linear(512, 2)
-        self.gap_head = nn.Sequential(nn.Linear(views * (512 + 2), hidden), nn.ReLU(inplace=True),
+        self.gap_head = nn.Sequential(nn.Linear(self.views * (512 + 2), hidden), nn.ReLU(inplace=True),
                                       nn.Linear(hidden, 1))
         self.hidden = hidden
+        self.pixel_mean: torch.Tensor | None
+        self.pixel_std: torch.Tensor | None
+        if "gamma" in self.view_kinds:
+            if len(mean) != 3 or len(std) != 3 or min(std) <= 0:
+                raise ValueError(f"mean and std must be 3 per-channel values, std > 0; got {mean}, {std}")
+            self.register_buffer("pixel_mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1))
+            self.register_buffer("pixel_std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1))
+        else:
+            self.pixel_mean = self.pixel_std = None
+
+    def view(self, x: torch.Tensor, kind: str) -> torch.Tensor:
+        """The normalized input ``x`` ``(n, 3, H, W)`` as view ``kind`` sees it."""
+        if kind == "frame":
+            return x
+        if kind == "mirror":
+            return torch.flip(x, dims=[3])
+        if kind == "gamma":
+            assert self.pixel_mean is not None and self.pixel_std is not None
+            pixels = (x * self.pixel_std + self.pixel_mean).clamp(0.0, 1.0)
+            return (pixels ** GAMMA - self.pixel_mean) / self.pixel_std
+        raise ValueError(f"unknown view {kind!r}")
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """The pooled 512-d trunk features, in float.
@@ -92,20 +164,24 @@ class FastTierNet(nn.Module):
         """Every view's answer ``(views, n, 2)``, in the frame's orientation (the mirrored view's ``d`` and
         ``theta`` negated back), and the gap score ``(n,)``. The answer of :meth:`both` is their mean."""
         n = x.shape[0]
-        if self.views == 2:
-            x = torch.cat([x, torch.flip(x, dims=[3])])
+        if self.views > 1:
+            x = torch.cat([self.view(x, kind) for kind in self.view_kinds])
         f = self.features(x)
         y = self.head(f)
         fg = f.detach() if detach_gap else f
         # the score also sees the answer: an extreme pose is itself a sign of a hard frame
         g = torch.cat([fg, y.detach()], dim=1)
-        if self.views == 2:
-            y = torch.stack([y[:n], -y[n:]])
-            # the mirrored view's answer flipped back, so that the head compares like with like
-            g = torch.cat([g[:n], torch.cat([g[n:, :512], -g[n:, 512:]], dim=1)], dim=1)
-        else:
-            y = y[None]
-        return y, self.gap_head(g)[:, 0]
+        if self.views == 1:
+            return y[None], self.gap_head(g)[:, 0]
+        answers, inputs = [], []
+        for k, kind in enumerate(self.view_kinds):
+            yk, gk = y[k * n:(k + 1) * n], g[k * n:(k + 1) * n]
+            if kind == "mirror":
+                # the mirrored view's answer flipped back, so that the head compares like with like
+                yk, gk = -yk, torch.cat([gk[:, :512], -gk[:, 512:]], dim=1)
+            answers.append(yk)
+            inputs.append(gk)
+        return torch.stack(answers), self.gap_head(torch.cat(inputs, dim=1))[:, 0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y, s = self.both(x)
@@ -145,7 +221,7 @@ def convert_fast_tier(model: FastTierNet) -> FastTierNet:
     return model
 
 
-def _empty_int8(hidden: int, views: int, engine: str = QUANT_ENGINE) -> FastTierNet:
+def _empty_int8(hidden: int, views: int | str | Sequence[str], engine: str = QUANT_ENGINE) -> FastTierNet:
     """The int8 structure with unfilled parameters, ready for a saved state dict packed for ``engine``."""
     m = prepare_qat(FastTierNet(hidden, views), engine)
     m.eval()
@@ -154,9 +230,11 @@ def _empty_int8(hidden: int, views: int, engine: str = QUANT_ENGINE) -> FastTier
     return m
 
 
-def load_fast_tier(path: str | Path, *, hidden: int = 128, views: int = 1, engine: str = "auto") -> FastTierNet:
+def load_fast_tier(path: str | Path, *, hidden: int = 128, views: int | str | Sequence[str] = 1,
+                   engine: str = "auto") -> FastTierNet:
     """The shipped int8 fast tier from its state dict (the structure is rebuilt, then filled), packed for
-    :func:`~perception.engines.quant_engine` ``(engine)``, which becomes the process's quantized engine."""
+    :func:`~perception.engines.quant_engine` ``(engine)``, which becomes the process's quantized engine.
+    ``views`` are the tier's, as its model card names them (:func:`view_kinds`)."""
     from perception.models import _load_state
 
     state: dict[str, Any] = _load_state(path)

@@ -118,7 +118,10 @@ def qat_from_int8(int8: FastTierNet) -> FastTierNet:
 
     from perception.models import quantization_warnings_filtered
 
-    q = prepare_qat(FastTierNet(int8.hidden, int8.views))
+    norm: dict[str, list[float]] = {}  # a photometric view's normalization, as the int8 tier holds it
+    if int8.pixel_mean is not None and int8.pixel_std is not None:
+        norm = {"mean": int8.pixel_mean.flatten().tolist(), "std": int8.pixel_std.flatten().tolist()}
+    q = prepare_qat(FastTierNet(int8.hidden, int8.view_kinds, **norm))
     src = dict(int8.named_modules())
     with torch.no_grad(), quantization_warnings_filtered():
         for name, mod in q.named_modules():
@@ -306,7 +309,7 @@ def _finetune_fast(cfg: FinetuneConfig, base_weights: Path, fast_card: dict[str,
     margin = float(tc.get("rank_margin", 0.25))
     view_loss = str(tc.get("view_loss", "answer"))  # the tier's own training: its views keep their roles
     model = qat_from_int8(load_fast_tier(base_weights, hidden=int(fast_card.get("hidden", 128)),
-                                         views=int(fast_card.get("views", 1))))
+                                         views=fast_card.get("views", 1)))
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.fast_lr,
                             weight_decay=cfg.weight_decay)
     steps = max(1, len(x) // cfg.batch_size)

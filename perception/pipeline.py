@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 
 from perception.distill import DistillConfig
 from perception.errors import DatasetError
+from perception.fast_tier import VIEW_KINDS, view_kinds
 from perception.scenes import SCENES
 from perception.train import TrainConfig
 
@@ -196,7 +197,7 @@ def _run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from
     card["models"] = {
         "slow": slow_entry(slow_record, assets / SLOW_WEIGHTS_NAME),
         "fast": {"architecture": "fast_tier", "weights": FAST_WEIGHTS_NAME, "hidden": fast_record["config"]["hidden"],
-                 "views": fast_record["config"].get("views", 1),
+                 "views": list(view_kinds(fast_record["config"].get("views", 1))),
                  "outputs": ["d", "theta", "gap_head"],
                  "description": "ResNet-18 student (torchvision quantizable trunk, weights=None), int8 trunk "
                                 "(QAT, x86 engine), float regression and gap heads",
@@ -284,11 +285,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--fast-lr", type=float, default=f.lr, help="peak learning rate of the float phase")
     g.add_argument("--fast-height", type=int, default=f.height, help="input height")
     g.add_argument("--fast-width", type=int, default=f.width, help="input width")
-    g.add_argument("--views", type=int, choices=[1, 2], default=f.views,
-                   help="2: every frame is also seen mirrored (one batch of two); the answer is the views' mean "
-                        "and the gap head reads both")
+    g.add_argument("--views", type=_views_arg, default=f.views, metavar="VIEWS",
+                   help="the views of every frame, comma-separated, the frame first, from "
+                        f"{', '.join(VIEW_KINDS)} (mirror: the mirror image; gamma: a copy with its pixels "
+                        "raised to 1.4), all one batch through the trunk; the answer is the views' mean and the "
+                        "gap head reads them all; 1 and 2 mean frame and frame,mirror")
     g.add_argument("--view-loss", choices=["answer", "each"], default=f.view_loss,
-                   help="with two views, what is fitted to the slow model: the views' mean (answer) or every "
+                   help="with several views, what is fitted to the slow model: the views' mean (answer) or every "
                         "view's answer (each: each view a model of the frame, their disagreement an ensemble's)")
     g.add_argument("--condition-weight", action="append", default=[], metavar="CONDITION=W",
                    help="weight of a condition's frames in the regression loss (repeatable; others weigh 1), "
@@ -323,6 +326,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--ft-cal-synthetic", type=int, default=ft.cal_synthetic,
                    help="how many generated calibration images are then added")
     return p
+
+
+def _views_arg(text: str) -> tuple[str, ...]:
+    try:
+        return view_kinds(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
 def parse_condition_weights(items: Sequence[str]) -> dict[str, float]:

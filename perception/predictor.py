@@ -107,7 +107,7 @@ def load_model(kind: str, folder: Path, card: ModelCard, *,
     elif arch == "fast_tier":
         from perception.fast_tier import load_fast_tier
 
-        model = load_fast_tier(path, hidden=int(entry.get("hidden", 128)), views=int(entry.get("views", 1)),
+        model = load_fast_tier(path, hidden=int(entry.get("hidden", 128)), views=entry.get("views", 1),
                                engine=engine)
     elif arch == "ptq_twin":
         model = load_fast(path, engine=engine)
@@ -136,8 +136,10 @@ class Predictor:
         self.eager = model.eval()
         example = torch.zeros(1, 3, preprocessor.height, preprocessor.width)
         self.model: nn.Module = trace_for_serving(self.eager, example) if trace else self.eager
-        #: how many views of a frame the model takes (2: the frame and its mirror image)
+        #: how many views of a frame the model takes, and their names (the frame first; see
+        #: :func:`perception.fast_tier.view_kinds`)
         self.views = int(getattr(model, "views", 1))
+        self.view_kinds: tuple[str, ...] = tuple(getattr(model, "view_kinds", ("frame",)))
         #: answers are clipped to the label box (no pose outside it is ever generated), which is what makes
         #: the selector's M a physical bound on the loss gap
         self.clip = clip

@@ -18,7 +18,7 @@ from perception.distill import (
     gap_loss_fn,
     regression_loss,
 )
-from perception.fast_tier import FastTierNet, convert_fast_tier, load_fast_tier, prepare_qat
+from perception.fast_tier import GAMMA, FastTierNet, convert_fast_tier, load_fast_tier, prepare_qat, view_kinds
 from perception.models import build_slow, quantization_warnings_filtered
 from perception.pipeline import main as train_main
 from perception.pipeline import run
@@ -30,10 +30,11 @@ from selector import Calibration
 pytestmark = pytest.mark.model
 
 
-@pytest.mark.parametrize("views", [1, 2])
+@pytest.mark.parametrize("views", [1, 2, "frame,mirror,gamma"])
 def test_the_int8_fast_tier_round_trips_through_its_state_dict(tmp_path, views):
     torch.manual_seed(0)
-    m = prepare_qat(FastTierNet(hidden=16, views=views))
+    # a photometric view's normalization travels in the state dict: another one than the default here
+    m = prepare_qat(FastTierNet(hidden=16, views=views, mean=(0.5, 0.4, 0.3), std=(0.2, 0.25, 0.3)))
     x = torch.randn(8, 3, 36, 64)
     m.train()
     m(x).sum().backward()  # a training step's forward and backward work with fake quantization
@@ -51,6 +52,47 @@ def test_the_int8_fast_tier_round_trips_through_its_state_dict(tmp_path, views):
     torch.testing.assert_close(a, b)
     # the heads stay in float: the answer is not on an int8 grid
     assert isinstance(back.head, torch.nn.Linear) and isinstance(back.gap_head[0], torch.nn.Linear)
+    assert back.view_kinds == view_kinds(views)
+    if "gamma" in back.view_kinds:
+        torch.testing.assert_close(back.pixel_std.flatten(), torch.tensor([0.2, 0.25, 0.3]))
+
+
+def test_views_are_named_the_frame_first_and_old_counts_still_read():
+    assert view_kinds(1) == view_kinds("1") == ("frame",)
+    assert view_kinds(2) == view_kinds(" 2 ") == ("frame", "mirror")  # model cards before named views
+    assert view_kinds("frame, gamma") == view_kinds(["frame", "gamma"]) == ("frame", "gamma")
+    for bad, message in ((3, "1 or 2"), (True, "not a view count"), ("frame,blur", "unknown view"),
+                         ("frame,mirror,frame", "named twice"), ("mirror,frame", "first view must be 'frame'"),
+                         ([], "first view must be 'frame'")):
+        with pytest.raises(ValueError, match=message):
+            view_kinds(bad)
+    with pytest.raises(ValueError, match="std > 0"):
+        FastTierNet(views="frame,gamma", std=(0.2, 0.0, 0.2))
+    assert DistillConfig(views=2).views == ("frame", "mirror")
+    assert DistillConfig(views=["frame", "gamma"]) == DistillConfig(views=("frame", "gamma"))  # as JSON reads back
+
+
+def test_the_gamma_view_darkens_the_pixels_and_keeps_the_answers_sign():
+    torch.manual_seed(0)
+    mean, std = (0.4, 0.4, 0.4), (0.25, 0.25, 0.25)
+    m = FastTierNet(hidden=8, views="frame,mirror,gamma", mean=mean, std=std).eval()
+    pixels = torch.rand(3, 3, 36, 64)
+    x = (pixels - 0.4) / 0.25
+    with torch.no_grad():
+        ys, s = m.both_views(x)
+        y, s1 = m.both(x)
+        seen = m.view(x, "gamma") * 0.25 + 0.4
+        by_hand = m.head(m.features(torch.cat([x, torch.flip(x, dims=[3]), (pixels ** GAMMA - 0.4) / 0.25])))
+    torch.testing.assert_close(seen, pixels ** GAMMA)
+    assert float((seen - pixels).max()) <= 1e-6 and float((seen - pixels).mean()) < -0.05  # darker, never lighter
+    assert ys.shape == (3, 3, 2) and s.shape == (3,)
+    # the frame's view as is, the mirror's negated back, the gamma copy's as is (its pose is the frame's)
+    torch.testing.assert_close(ys[0], by_hand[:3])
+    torch.testing.assert_close(ys[1], -by_hand[3:6])
+    torch.testing.assert_close(ys[2], by_hand[6:])
+    torch.testing.assert_close(y, ys.mean(dim=0))
+    torch.testing.assert_close(s, s1)
+    assert m.gap_head[0].in_features == 3 * (512 + 2)
 
 
 def _small_tier(views: int) -> FastTierNet:
@@ -162,18 +204,22 @@ def _cfg(tmp_path, name, **kw):
     return DistillConfig(**(base | kw))
 
 
-@pytest.mark.parametrize(("augment", "weights"), [(0.0, {}), (0.5, {}), (0.0, {"night": 2.0})],
-                         ids=["plain", "jitter", "night-weighted"])
-def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene, augment, weights):
-    """Also with photometric jitter (its draws are seeded by the step, so a resumed run jitters the same) and
-    with a condition weighted (the weights survive the checkpoint's configuration)."""
+@pytest.mark.parametrize(("augment", "weights", "views"),
+                         [(0.0, {}, 2), (0.5, {}, 2), (0.0, {"night": 2.0}, 2), (0.0, {}, "frame,gamma")],
+                         ids=["plain", "jitter", "night-weighted", "gamma-view"])
+def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene, augment, weights, views):
+    """Also with photometric jitter (its draws are seeded by the step, so a resumed run jitters the same),
+    with a condition weighted (the weights survive the checkpoint's configuration) and with named views
+    (they survive it too, and the photometric view's normalization is the student's preprocessing)."""
     teacher, pre = _teacher(tmp_path)
-    full = distill(_cfg(tmp_path, "full", augment=augment, condition_weights=weights), teacher, pre, quiet=True)
+    full = distill(_cfg(tmp_path, "full", augment=augment, condition_weights=weights, views=views), teacher, pre,
+                   quiet=True)
     assert full is not None and [h["phase"] for h in full["history"]] == ["float", "qat"]
     assert {"mse_to_slow", "score_spearman", "score_headroom"} <= set(full["val_int8"])
     assert full["config"]["augment"] == augment and full["config"]["condition_weights"] == weights
     assert (full["jitter"] is None) == (augment == 0) and (not augment or full["jitter"]["p"] == augment)
-    cfg = _cfg(tmp_path, "split", augment=augment, condition_weights=weights)
+    assert full["config"]["views"] == view_kinds(views)
+    cfg = _cfg(tmp_path, "split", augment=augment, condition_weights=weights, views=views)
     assert distill(cfg, teacher, pre, quiet=True, max_steps=4) is None  # stops in the QAT phase
     assert torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)["phase"] == "qat"
     resumed = distill(cfg, teacher, pre, quiet=True, resume=True)
@@ -181,6 +227,9 @@ def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene, augment
     with quantization_warnings_filtered():  # torch's own loader of quantized tensors warns (TypedStorage)
         a = torch.load(tmp_path / "full" / "fast_tier_int8.pt", weights_only=True)
         b = torch.load(tmp_path / "split" / "fast_tier_int8.pt", weights_only=True)
+    assert ("pixel_mean" in a) == ("gamma" in view_kinds(views))
+    if "pixel_mean" in a:
+        torch.testing.assert_close(a["pixel_mean"].flatten(), torch.tensor(Preprocessor(24, 40).mean))
     for k, v in a.items():
         if isinstance(v, torch.Tensor) and v.is_floating_point():
             torch.testing.assert_close(v, b[k], rtol=1e-4, atol=1e-5)
@@ -276,6 +325,8 @@ def test_the_protocol_runs_end_to_end_and_records_where_every_image_went(tmp_pat
     [p] = fast.predict([np.zeros((200, 360, 3), np.uint8)])
     assert set(p.scores) == {"gap_head"}
     assert card["evaluation"]["n"] == 32 and card["benchmark"]["fast_views"] == 2
+    assert card["models"]["fast"]["views"] == ["frame", "mirror"] == list(fast.view_kinds)
+    assert card["benchmark"]["fast_view_kinds"] == ["frame", "mirror"]
     # run again: every stage is found done, nothing is retrained
     before = (tmp_path / "run" / "fast" / "fast_tier_int8.pt").stat().st_mtime_ns
     again = run(tmp_path / "run", slow, _cfg(tmp_path, "run/fast", val_start=16), calibration=("calibration", 48, 64),
@@ -290,6 +341,10 @@ def test_the_command_refuses_bad_arguments(tmp_path, capsys):
     assert "epochs must be >= 1" in capsys.readouterr().err
     assert train_main(["--out", str(tmp_path / "x"), "--stages", "slow,paint"]) == 2
     assert "unknown stage" in capsys.readouterr().err
+    for views, message in (("frame,sepia", "unknown view"), ("mirror", "first view must be 'frame'"), ("3", "1 or 2")):
+        with pytest.raises(SystemExit) as exc:
+            train_main(["--out", str(tmp_path / "x"), "--views", views])
+        assert exc.value.code == 2 and message in capsys.readouterr().err
     assert train_main(["--out", str(tmp_path / "x"), "--slow-from", str(tmp_path / "nowhere")]) == 2
     assert "model_card.json not found" in capsys.readouterr().err
     for flag in ("--slow-augment", "--augment"):

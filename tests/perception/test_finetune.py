@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from perception.fast_tier import view_kinds
 from perception.finetune import qat_from_int8, split_groups
 from perception.pipeline import main
 
@@ -41,7 +42,24 @@ def test_the_int8_fast_tier_converts_back_from_its_qat_twin_exactly():
     with torch.inference_mode():
         after = again(x).numpy()
     np.testing.assert_array_equal(after, before)
-    assert int(card.get("views", 1)) == q.views
+    assert view_kinds(card.get("views", 1)) == q.view_kinds == int8.view_kinds
+
+
+def test_a_photometric_views_normalization_survives_the_qat_twin():
+    from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
+
+    torch.manual_seed(0)
+    m = prepare_qat(FastTierNet(hidden=8, views="frame,mirror,gamma", mean=(0.5, 0.4, 0.3), std=(0.2, 0.25, 0.3)))
+    x = torch.randn(4, 3, 36, 64)
+    m.eval()
+    with torch.no_grad():
+        m(x)
+    int8 = convert_fast_tier(m)
+    q = qat_from_int8(int8)
+    assert q.view_kinds == int8.view_kinds
+    torch.testing.assert_close(q.pixel_mean, int8.pixel_mean)
+    torch.testing.assert_close(q.pixel_std, int8.pixel_std)
+    torch.testing.assert_close(q.view(x, "gamma"), int8.view(x, "gamma"))
 
 
 def test_split_keeps_episodes_and_blocks_together():
