@@ -369,7 +369,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
               f"from {res['engines'][0]}'s by up to {d['max_d_m']:.3f} m, {d['max_theta_deg']:.3f} deg, score "
               f"{d['max_score']:.4f} ({d['frames']} frames; the model card and the selector's table are "
               f"{QUANT_ENGINE}'s)")
-    kinds = res.get("fast_view_kinds") or (["frame", "mirror"] if res["fast_views"] == 2 else ["frame"])
+    kinds = res["fast_view_kinds"]
     views = (f"its {len(kinds)} views ({', '.join(kinds)}; one batch of {len(kinds)}) and both heads included"
              if len(kinds) > 1 else
              f"one view; with a mirror pass x{res.get('fast_mirror_over_slow_latency', float('nan')):.2f}")

@@ -108,8 +108,6 @@ class FastTierNet(nn.Module):
         super().__init__()
         #: the views' names, the frame first
         self.view_kinds = view_kinds(views)
-        #: how many views of a frame go through the trunk
-        self.views = len(self.view_kinds)
         with quantization_warnings_filtered():
             base = tvq.resnet18(weights=None, quantize=False, num_classes=2)
         self.quant = QuantStub()
@@ -130,6 +128,11 @@ class FastTierNet(nn.Module):
             self.register_buffer("pixel_std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1))
         else:
             self.pixel_mean = self.pixel_std = None
+
+    @property
+    def views(self) -> int:
+        """How many views of a frame go through the trunk."""
+        return len(self.view_kinds)
 
     def view(self, x: torch.Tensor, kind: str) -> torch.Tensor:
         """The normalized input ``x`` ``(n, 3, H, W)`` as view ``kind`` sees it."""

@@ -136,9 +136,8 @@ class Predictor:
         self.eager = model.eval()
         example = torch.zeros(1, 3, preprocessor.height, preprocessor.width)
         self.model: nn.Module = trace_for_serving(self.eager, example) if trace else self.eager
-        #: how many views of a frame the model takes, and their names (the frame first; see
+        #: the names of the views of a frame the model takes (the frame first; see
         #: :func:`perception.fast_tier.view_kinds`)
-        self.views = int(getattr(model, "views", 1))
         self.view_kinds: tuple[str, ...] = tuple(getattr(model, "view_kinds", ("frame",)))
         #: answers are clipped to the label box (no pose outside it is ever generated), which is what makes
         #: the selector's M a physical bound on the loss gap
@@ -172,6 +171,11 @@ class Predictor:
         if threads is not None:
             torch.set_num_threads(threads)
         return cls(model, pre, kind, score_names=scores, identity=identity, trace=trace, engine=packed)
+
+    @property
+    def views(self) -> int:
+        """How many views of a frame the model takes (2: the frame and its mirror image)."""
+        return len(self.view_kinds)
 
     def warmup(self, n: int = 3) -> None:
         x = np.zeros((self.preprocessor.height, self.preprocessor.width, 3), dtype=np.uint8)
