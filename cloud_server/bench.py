@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from serving.help_format import HelpFormatter
 from serving.local import free_port, service, wait_ready
 
 __all__ = ["main"]
@@ -72,7 +73,7 @@ def _frame() -> bytes:
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="edgecloud-bench-cloud", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 4, 8], help="closed-loop client counts")
     p.add_argument("--requests", type=int, default=200, help="requests per measurement")
     p.add_argument("--batch-size", type=int, default=8, help="batch_max_size of the batching server")

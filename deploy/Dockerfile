@@ -20,7 +20,7 @@ WORKDIR /app
 # The router needs the zenoh library and pydantic (SecretStr, for its password), nothing else of the project.
 FROM python AS zenoh
 RUN pip install eclipse-zenoh==1.10.2 "pydantic>=2.7"
-COPY serving/__init__.py serving/zenoh_util.py serving/router.py serving/
+COPY serving/__init__.py serving/help_format.py serving/zenoh_util.py serving/router.py serving/
 USER edgecloud
 EXPOSE 7447
 ENTRYPOINT ["python", "-m", "serving.router"]

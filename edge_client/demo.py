@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from selector import SERVING_POLICIES
+from serving.help_format import HelpFormatter
 from serving.local import free_port, local_deployment
 
 __all__ = ["main"]
@@ -91,7 +92,7 @@ def http_frames(client: Any, url: str, frames: Iterator[tuple[bytes, dict[str, f
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-demo", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--zenoh-frames", type=int, default=100, help="frames streamed over Zenoh")
     p.add_argument("--http-frames", type=int, default=50, help="frames sent over HTTP")
     p.add_argument("--fps", type=float, default=10.0, help="frame rate of the Zenoh stream")

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from serving.help_format import HelpFormatter
 from serving.zenoh_util import (
     FrameHeader,
     ZenohSettingError,
@@ -160,7 +161,7 @@ def run_stream(session: Any, robot: str, frames: Iterator[tuple[bytes, dict[str,
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-robot", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--robot", default="robot1", help="robot name in the key expressions")
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)")

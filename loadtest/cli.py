@@ -31,6 +31,7 @@ from typing import Any
 
 from edge_client.settings import DEFAULT_LAM
 from perception.scenes import SCENES
+from serving.help_format import HelpFormatter
 
 __all__ = ["main"]
 
@@ -86,11 +87,11 @@ def _target_args(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-loadtest", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="cost vs loss per policy, with the lambda sweep",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     _target_args(r)
     r.add_argument("--frames", type=_positive(int), default=200, help="frames in the held-out stream")
     r.add_argument("--source", default="test", help="test, trajectory, or a TaxiNet-format folder")
@@ -119,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bars")
 
     t = sub.add_parser("throughput", help="the edge's saturation throughput against the raw model's",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     _target_args(t)
     t.add_argument("--rates", type=_positive(float), nargs="+", default=[10.0, 20.0, 40.0, 80.0, 160.0],
                    help="offered rates (req/s), open loop")
@@ -149,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --client hey: after the steps, this many requests at the most connections, and the "
                         "edge's RSS before and after")
     m = sub.add_parser("malformed", help="the corpus of malformed images, at scale, against edge and cloud",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     _target_args(m)
     m.add_argument("--repeats", type=_positive(int), default=20, help="times each item is sent")
     m.add_argument("--concurrency", type=_positive(int), default=8, help="clients")
@@ -158,10 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--out", type=Path, default=Path("runs/malformed"), help="folder for the results")
 
     b = sub.add_parser("testbed", help="edge and cloud in two network namespaces over a shaped link (root)",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     bs = b.add_subparsers(dest="action", required=True)
     sw = bs.add_parser("sweep", help="slow-call share, c_slow and reward against uplink bandwidth",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     sw.add_argument("--bandwidths", nargs="+", default=["100mbit", "20mbit", "8mbit", "4mbit", "2mbit", "1mbit"],
                     help="uplink rates in tc syntax, run from generous to tight")
     sw.add_argument("--frames", type=_positive(int), default=60, help="frames per policy and setting")
@@ -171,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", type=Path, default=Path("runs/testbed"), help="folder for the results")
     sw.add_argument("--no-plots", action="store_true")
     co = bs.add_parser("congestion", help="slow-call share, c_slow, refusals and reward against offered load, "
-                       "over an uplink narrower than the load", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       "over an uplink narrower than the load", formatter_class=HelpFormatter)
     co.add_argument("--bandwidth", default="8mbit", help="uplink rate in tc syntax (8mbit: about 7 frames/s)")
     co.add_argument("--rates", type=_positive(float), nargs="+", default=[2.0, 4.0, 8.0, 16.0, 32.0],
                     help="offered requests per second, open loop, from light to heavy")
@@ -182,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--out", type=Path, default=Path("runs/congestion"), help="folder for the results")
     co.add_argument("--no-plots", action="store_true")
     fa = bs.add_parser("faults", help="link cut, cloud killed, cloud flooded, during an open-loop load",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     fa.add_argument("--rate", type=_positive(float), default=8.0, help="offered requests per second")
     fa.add_argument("--phase", type=_positive(float), default=15.0, help="seconds of each fault and each recovery")
     fa.add_argument("--soak", type=float, default=0.0, help="seconds of a final steady phase (memory soak)")
@@ -195,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("drift", help="static, online and freshly calibrated selectors across a change of "
                        "conditions (offline replay of the shipped models)",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     d.add_argument("--new", choices=("night", "overcast", "morning", "afternoon"), default="night",
                    help="the condition the stream switches to")
     d.add_argument("--new-scene", choices=SCENES, default=None,

@@ -30,6 +30,7 @@ import numpy as np
 from perception.engines import ENGINES, QUANT_ENGINE, quant_engine
 from perception.errors import PerceptionError
 from perception.scenes import SCENES
+from serving.help_format import HelpFormatter
 
 ASSETS_HELP = "folder of the shipped models (default: the package's assets)"
 
@@ -527,7 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-perception", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = HelpFormatter
 
     g = sub.add_parser("generate", help="write runway images and a TaxiNet labels.csv", formatter_class=fmt)
     g.add_argument("--out", required=True, help="output folder")

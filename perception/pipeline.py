@@ -40,6 +40,7 @@ from perception.errors import DatasetError
 from perception.fast_tier import VIEW_KINDS, view_kinds
 from perception.scenes import SCENES
 from perception.train import TrainConfig
+from serving.help_format import HelpFormatter
 
 if TYPE_CHECKING:
     from perception.finetune import FinetuneConfig
@@ -251,7 +252,7 @@ def _run(out: Path, slow_cfg: TrainConfig, fast_cfg: DistillConfig, *, slow_from
 def build_parser() -> argparse.ArgumentParser:
     s, f = TrainConfig(), DistillConfig()
     p = argparse.ArgumentParser(prog="edgecloud-train", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--out", default="runs/models", help="folder of the run: slow/, fast/, assets/")
     p.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {', '.join(STAGES)}")
     p.add_argument("--slow-from", type=Path, default=None,

@@ -17,6 +17,7 @@ from typing import Any
 from scenarios.linreg import PAPER_IMPROVEMENT, LinRegConfig, LinRegResult, Setting, run
 from scenarios.report import format_headlines, format_policy_table, write_json
 from selector.errors import SelectorError
+from serving.help_format import HelpFormatter
 
 _SETTINGS: dict[str, tuple[Setting, ...]] = {"paper": ("paper",), "coreset": ("coreset",),
                                               "both": ("paper", "coreset")}
@@ -28,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="edgecloud-linreg",
         description="Reproduce the linear-regression scenario of the paper: Fast, Slow, Random, Selector "
         "(Eq. offPolLR, Eq. offPolDNN, empirical table) and Oracle on Gaussian input streams.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--setting", choices=sorted(_SETTINGS), default="both",
                    help="'paper': fast outputs inside Eq. coresetLR's interval with a known eps; 'coreset': a real "

@@ -21,6 +21,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from serving.help_format import HelpFormatter
+
 __all__ = ["main"]
 
 DYNAMICS_TEXT = {
@@ -32,7 +34,7 @@ POLICY_ORDER = ("fast", "slow", "random", "selector", "oracle", "fast (unbloated
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-rover", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--dem", type=Path, help="a DEM: GeoTIFF (.tif) or NumPy (.npy) heightmap, meters")
     p.add_argument("--dem-resolution", type=float, help="meters per DEM cell (required for .npy)")
     p.add_argument("--routes", type=Path, help="JSON {name: [[x, y], ...]} of evaluation routes (meters)")

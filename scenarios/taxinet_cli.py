@@ -19,11 +19,12 @@ import numpy as np
 
 from scenarios.report import format_headlines, format_policy_table, write_json
 from scenarios.taxinet import ACCOUNTINGS, PAPER, TaxiNetResult, evaluate_offline, lambda_sweep, sweep_checks
+from serving.help_format import HelpFormatter
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-taxinet", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--n", type=int, default=PAPER["test_images"], help="test-split images (the paper used 18,372)")
     p.add_argument("--seed", type=int, default=0, help="dataset seed")
     p.add_argument("--beta", type=float, default=3e-4, help="weight on cost (alpha = 1) for the policy tables")

@@ -22,15 +22,16 @@ from selector.calibration import Calibration, calibrate
 from selector.decision import decide
 from selector.errors import SelectorError
 from selector.reward import RewardWeights
+from serving.help_format import HelpFormatter
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-selector", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
 
     c = sub.add_parser("calibrate", help="fit epsilon, M and the empirical gap table from paired outputs",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     c.add_argument("pairs", type=Path, help=".npz file with arrays y_fast, y_slow and optionally y_true, shape (n, m)")
     c.add_argument("-o", "--output", type=Path, required=True, help="calibration JSON to write")
     c.add_argument("--delta", type=float, default=0.05, help="share of pairs allowed outside the coreset relation")
@@ -55,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("calibration", type=Path, help="calibration JSON")
 
     d = sub.add_parser("decide", help="the Lemma 1 decision for one fast output",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=HelpFormatter)
     d.add_argument("calibration", type=Path, help="calibration JSON")
     d.add_argument("--y-fast", type=float, nargs="+", required=True, help="the fast model's output")
     d.add_argument("--c-slow", type=float, required=True, help="the slow tier's extra cost")

@@ -51,6 +51,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from serving.help_format import HelpFormatter
+
 __all__ = ["DEFAULT_CLIENTS", "DEFAULT_ROBOTS", "DEFAULT_SERVERS", "ROUTER_SANS", "SERVER_ALIASES", "SERVER_SANS",
            "SERVICE_USERS", "SiteCerts", "make_certs", "make_robot_tokens", "make_zenoh_users", "main"]
 
@@ -322,7 +324,7 @@ def _give_secrets(path: Path, names: Sequence[str], nbytes: int, *, group_readab
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m serving.certs", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--out", default="certs", help="folder for the files (created; git-ignored as certs/)")
     p.add_argument("--client", action="append", metavar="NAME",
                    help="a participant that gets a client certificate (repeatable; default "

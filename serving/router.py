@@ -40,6 +40,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from serving.help_format import HelpFormatter
 from serving.zenoh_util import (
     ZenohSettingError,
     ZenohSettings,
@@ -54,7 +55,7 @@ __all__ = ["main"]
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-zenoh-router", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("-l", "--listen", action="append", metavar="ENDPOINT",
                    help="an endpoint to listen on, such as tcp/0.0.0.0:7447 (repeatable; default tcp/0.0.0.0:7447)")
     p.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",

@@ -34,6 +34,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from serving.help_format import HelpFormatter
 from serving.zenoh_util import (
     CLOUD_TELEMETRY,
     EDGE_TELEMETRY,
@@ -163,7 +164,7 @@ def write_acl(path: str | Path, acl: dict[str, Any], *, header: str = "") -> Non
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="edgecloud-zenoh-acl", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--robot", action="append", default=[], metavar="ID",
                    help="a robot id, also its username (repeatable)")
     p.add_argument("--robots-file", type=Path, metavar="PATH",
