@@ -12,8 +12,9 @@ Its forward pass returns ``(n, 3)``: the two regression outputs and the score.
 
 A tier may see every frame in several *views* (:data:`VIEW_KINDS`), all as one batch through the trunk: the
 frame itself, its mirror image (``"mirror"``; its answer is negated back, since mirroring negates ``d`` and
-``theta``) and a photometric copy (``"gamma"``: the pixels in [0, 1] raised to :data:`GAMMA`, which darkens the
-mid-tones as dusk does; the pose, so the answer, is unchanged). The answer is the views' mean; the gap head
+``theta``) and photometric copies (``"gamma"``: the pixels in [0, 1] raised to :data:`GAMMA`, which darkens the
+mid-tones as dusk does; ``"bright"``: raised to ``1 / GAMMA``, which lifts the shadows, and a night frame's
+near-black ground most; the pose, so the answer, is unchanged). The answer is the views' mean; the gap head
 reads every view's features and answer, so their disagreement is among its inputs. The trunk is trained
 quantization-aware (``torch.ao`` eager QAT, ``x86`` engine) and converted to int8; both heads stay in float
 behind a ``DeQuantStub`` (a 512-wide linear layer costs nothing next to the convolutions, and keeping the
@@ -43,6 +44,7 @@ __all__ = [
     "FAST_TIER_OUTPUTS",
     "GAMMA",
     "GAP_SCORE",
+    "PHOTOMETRIC_VIEWS",
     "VIEW_KINDS",
     "FastTierNet",
     "convert_fast_tier",
@@ -57,10 +59,12 @@ FAST_TIER_OUTPUTS = ("d", "theta", "gap_score")
 GAP_SCORE = "gap_head"
 
 
-#: The views a tier can see of a frame: the frame, its mirror image, a gamma-darkened copy.
-VIEW_KINDS = ("frame", "mirror", "gamma")
-#: The exponent of the ``"gamma"`` view, on pixels in [0, 1].
+#: The views a tier can see of a frame: the frame, its mirror image, a gamma-darkened and a brightened copy.
+VIEW_KINDS = ("frame", "mirror", "gamma", "bright")
+#: The exponent of the ``"gamma"`` view, on pixels in [0, 1]; the ``"bright"`` view's is its inverse.
 GAMMA = 1.4
+#: The views that raise the pixels in [0, 1] to a power, and their exponents.
+PHOTOMETRIC_VIEWS = {"gamma": GAMMA, "bright": 1.0 / GAMMA}
 
 
 def view_kinds(spec: int | str | Sequence[str]) -> tuple[str, ...]:
@@ -98,9 +102,9 @@ class FastTierNet(nn.Module):
 
     ``views`` (see :func:`view_kinds`): with more than the frame, every frame is also seen in the other views
     (one batch through the trunk): the answer is the mean of the views' answers in the frame's orientation,
-    and the gap head reads all the views' features and answers. A ``"gamma"`` view works on pixels, so the
-    network holds the input normalization ``mean`` and ``std`` (the preprocessor's, per channel) as buffers of
-    its state dict.
+    and the gap head reads all the views' features and answers. A photometric view (:data:`PHOTOMETRIC_VIEWS`)
+    works on pixels, so the network holds the input normalization ``mean`` and ``std`` (the preprocessor's, per
+    channel) as buffers of its state dict.
     """
 
     def __init__(self, hidden: int = 128, views: int | str | Sequence[str] = 1, *,
@@ -121,7 +125,7 @@ class FastTierNet(nn.Module):
         self.hidden = hidden
         self.pixel_mean: torch.Tensor | None
         self.pixel_std: torch.Tensor | None
-        if "gamma" in self.view_kinds:
+        if any(v in PHOTOMETRIC_VIEWS for v in self.view_kinds):
             if len(mean) != 3 or len(std) != 3 or min(std) <= 0:
                 raise ValueError(f"mean and std must be 3 per-channel values, std > 0; got {mean}, {std}")
             self.register_buffer("pixel_mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1))
@@ -140,10 +144,10 @@ class FastTierNet(nn.Module):
             return x
         if kind == "mirror":
             return torch.flip(x, dims=[3])
-        if kind == "gamma":
+        if kind in PHOTOMETRIC_VIEWS:
             assert self.pixel_mean is not None and self.pixel_std is not None
             pixels = (x * self.pixel_std + self.pixel_mean).clamp(0.0, 1.0)
-            return (pixels ** GAMMA - self.pixel_mean) / self.pixel_std
+            return (pixels ** PHOTOMETRIC_VIEWS[kind] - self.pixel_mean) / self.pixel_std
         raise ValueError(f"unknown view {kind!r}")
 
     def features(self, x: torch.Tensor) -> torch.Tensor:

@@ -288,9 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--fast-width", type=int, default=f.width, help="input width")
     g.add_argument("--views", type=_views_arg, default=f.views, metavar="VIEWS",
                    help="the views of every frame, comma-separated, the frame first, from "
-                        f"{', '.join(VIEW_KINDS)} (mirror: the mirror image; gamma: a copy with its pixels "
-                        "raised to 1.4), all one batch through the trunk; the answer is the views' mean and the "
-                        "gap head reads them all; 1 and 2 mean frame and frame,mirror")
+                        f"{', '.join(VIEW_KINDS)} (mirror: the mirror image; gamma, bright: copies with their "
+                        "pixels raised to 1.4 and to 1/1.4), all one batch through the trunk; the answer is the "
+                        "views' mean and the gap head reads them all; 1 and 2 mean frame and frame,mirror")
     g.add_argument("--view-loss", choices=["answer", "each"], default=f.view_loss,
                    help="with several views, what is fitted to the slow model: the views' mean (answer) or every "
                         "view's answer (each: each view a model of the frame, their disagreement an ensemble's)")

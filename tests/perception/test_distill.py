@@ -18,7 +18,15 @@ from perception.distill import (
     gap_loss_fn,
     regression_loss,
 )
-from perception.fast_tier import GAMMA, FastTierNet, convert_fast_tier, load_fast_tier, prepare_qat, view_kinds
+from perception.fast_tier import (
+    GAMMA,
+    PHOTOMETRIC_VIEWS,
+    FastTierNet,
+    convert_fast_tier,
+    load_fast_tier,
+    prepare_qat,
+    view_kinds,
+)
 from perception.models import build_slow, quantization_warnings_filtered
 from perception.pipeline import main as train_main
 from perception.pipeline import run
@@ -30,7 +38,7 @@ from selector import Calibration
 pytestmark = pytest.mark.model
 
 
-@pytest.mark.parametrize("views", [1, 2, "frame,mirror,gamma"])
+@pytest.mark.parametrize("views", [1, 2, "frame,mirror,gamma", "frame,bright"])
 def test_the_int8_fast_tier_round_trips_through_its_state_dict(tmp_path, views):
     torch.manual_seed(0)
     # a photometric view's normalization travels in the state dict: another one than the default here
@@ -53,8 +61,10 @@ def test_the_int8_fast_tier_round_trips_through_its_state_dict(tmp_path, views):
     # the heads stay in float: the answer is not on an int8 grid
     assert isinstance(back.head, torch.nn.Linear) and isinstance(back.gap_head[0], torch.nn.Linear)
     assert back.view_kinds == view_kinds(views)
-    if "gamma" in back.view_kinds:
+    if set(back.view_kinds) & set(PHOTOMETRIC_VIEWS):
         torch.testing.assert_close(back.pixel_std.flatten(), torch.tensor([0.2, 0.25, 0.3]))
+    else:
+        assert back.pixel_std is None and "pixel_std" not in back.state_dict()
 
 
 def test_views_are_named_the_frame_first_and_old_counts_still_read():
@@ -93,6 +103,24 @@ def test_the_gamma_view_darkens_the_pixels_and_keeps_the_answers_sign():
     torch.testing.assert_close(y, ys.mean(dim=0))
     torch.testing.assert_close(s, s1)
     assert m.gap_head[0].in_features == 3 * (512 + 2)
+
+
+def test_the_bright_view_lifts_the_shadows_most_and_keeps_the_answers_sign():
+    torch.manual_seed(0)
+    m = FastTierNet(hidden=8, views="frame,bright", mean=(0.4, 0.4, 0.4), std=(0.25, 0.25, 0.25)).eval()
+    pixels = torch.rand(2, 3, 36, 64) * 0.2  # a night frame: near-black
+    x = (pixels - 0.4) / 0.25
+    with torch.no_grad():
+        ys, _ = m.both_views(x)
+        seen = m.view(x, "bright") * 0.25 + 0.4
+        by_hand = m.head(m.features(torch.cat([x, (pixels ** (1 / GAMMA) - 0.4) / 0.25])))
+    torch.testing.assert_close(seen, pixels ** (1 / GAMMA))
+    lift = seen - pixels
+    assert float(lift.min()) >= -1e-6 and float(lift.mean()) > 0.04  # lighter, never darker
+    dark = pixels < 0.05
+    assert float(lift[dark].mean() / pixels[dark].mean()) > float(lift[~dark].mean() / pixels[~dark].mean())
+    torch.testing.assert_close(ys[1], by_hand[2:])  # the bright copy's answer as is: its pose is the frame's
+    assert view_kinds("frame,mirror,bright") == ("frame", "mirror", "bright")
 
 
 def _small_tier(views: int) -> FastTierNet:
@@ -227,7 +255,7 @@ def test_distillation_resumes_to_the_same_weights(tmp_path, first_scene, augment
     with quantization_warnings_filtered():  # torch's own loader of quantized tensors warns (TypedStorage)
         a = torch.load(tmp_path / "full" / "fast_tier_int8.pt", weights_only=True)
         b = torch.load(tmp_path / "split" / "fast_tier_int8.pt", weights_only=True)
-    assert ("pixel_mean" in a) == ("gamma" in view_kinds(views))
+    assert ("pixel_mean" in a) == bool(set(view_kinds(views)) & set(PHOTOMETRIC_VIEWS))
     if "pixel_mean" in a:
         torch.testing.assert_close(a["pixel_mean"].flatten(), torch.tensor(Preprocessor(24, 40).mean))
     for k, v in a.items():

@@ -49,7 +49,8 @@ def test_a_photometric_views_normalization_survives_the_qat_twin():
     from perception.fast_tier import FastTierNet, convert_fast_tier, prepare_qat
 
     torch.manual_seed(0)
-    m = prepare_qat(FastTierNet(hidden=8, views="frame,mirror,gamma", mean=(0.5, 0.4, 0.3), std=(0.2, 0.25, 0.3)))
+    m = prepare_qat(FastTierNet(hidden=8, views="frame,mirror,gamma,bright", mean=(0.5, 0.4, 0.3),
+                                std=(0.2, 0.25, 0.3)))
     x = torch.randn(4, 3, 36, 64)
     m.eval()
     with torch.no_grad():
@@ -59,7 +60,8 @@ def test_a_photometric_views_normalization_survives_the_qat_twin():
     assert q.view_kinds == int8.view_kinds
     torch.testing.assert_close(q.pixel_mean, int8.pixel_mean)
     torch.testing.assert_close(q.pixel_std, int8.pixel_std)
-    torch.testing.assert_close(q.view(x, "gamma"), int8.view(x, "gamma"))
+    for kind in ("gamma", "bright"):
+        torch.testing.assert_close(q.view(x, kind), int8.view(x, kind))
 
 
 def test_split_keeps_episodes_and_blocks_together():
