@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 from serving.local import free_port, service, wait_ready
 
 __all__ = ["main"]

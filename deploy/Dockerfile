@@ -17,10 +17,13 @@ RUN python3 -m venv /opt/venv \
  && mkdir -p /app /runs && chown edgecloud:edgecloud /app /runs
 WORKDIR /app
 
-# The router needs the zenoh library and pydantic (SecretStr, for its password), nothing else of the project.
+# The router needs the zenoh library and pydantic (SecretStr, for its password), nothing else of the project:
+# three modules of serving, and the help formatter alone in selector/ (no __init__.py, so a namespace package
+# that does not import the selector and NumPy).
 FROM python AS zenoh
 RUN pip install eclipse-zenoh==1.10.2 "pydantic>=2.7"
-COPY serving/__init__.py serving/help_format.py serving/zenoh_util.py serving/router.py serving/
+COPY serving/__init__.py serving/zenoh_util.py serving/router.py serving/
+COPY selector/help_format.py selector/
 USER edgecloud
 EXPOSE 7447
 ENTRYPOINT ["python", "-m", "serving.router"]

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from selector import SERVING_POLICIES
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 from serving.local import free_port, local_deployment
 
 __all__ = ["main"]

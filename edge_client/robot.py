@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 from serving.zenoh_util import (
     FrameHeader,
     ZenohSettingError,

@@ -31,7 +31,7 @@ from typing import Any
 
 from edge_client.settings import DEFAULT_LAM
 from perception.scenes import SCENES
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 
 __all__ = ["main"]
 

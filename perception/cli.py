@@ -30,7 +30,7 @@ import numpy as np
 from perception.engines import ENGINES, QUANT_ENGINE, quant_engine
 from perception.errors import PerceptionError
 from perception.scenes import SCENES
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 
 ASSETS_HELP = "folder of the shipped models (default: the package's assets)"
 

@@ -40,7 +40,7 @@ from perception.errors import DatasetError
 from perception.fast_tier import VIEW_KINDS, view_kinds
 from perception.scenes import SCENES
 from perception.train import TrainConfig
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 
 if TYPE_CHECKING:
     from perception.finetune import FinetuneConfig

@@ -17,7 +17,7 @@ from typing import Any
 from scenarios.linreg import PAPER_IMPROVEMENT, LinRegConfig, LinRegResult, Setting, run
 from scenarios.report import format_headlines, format_policy_table, write_json
 from selector.errors import SelectorError
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 
 _SETTINGS: dict[str, tuple[Setting, ...]] = {"paper": ("paper",), "coreset": ("coreset",),
                                               "both": ("paper", "coreset")}

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 
 __all__ = ["main"]
 

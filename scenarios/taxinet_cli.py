@@ -19,7 +19,7 @@ import numpy as np
 
 from scenarios.report import format_headlines, format_policy_table, write_json
 from scenarios.taxinet import ACCOUNTINGS, PAPER, TaxiNetResult, evaluate_offline, lambda_sweep, sweep_checks
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 
 
 def build_parser() -> argparse.ArgumentParser:

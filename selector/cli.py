@@ -21,8 +21,8 @@ import numpy as np
 from selector.calibration import Calibration, calibrate
 from selector.decision import decide
 from selector.errors import SelectorError
+from selector.help_format import HelpFormatter
 from selector.reward import RewardWeights
-from serving.help_format import HelpFormatter
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -51,7 +51,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 
 __all__ = ["DEFAULT_CLIENTS", "DEFAULT_ROBOTS", "DEFAULT_SERVERS", "ROUTER_SANS", "SERVER_ALIASES", "SERVER_SANS",
            "SERVICE_USERS", "SiteCerts", "make_certs", "make_robot_tokens", "make_zenoh_users", "main"]

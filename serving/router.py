@@ -40,7 +40,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 from serving.zenoh_util import (
     ZenohSettingError,
     ZenohSettings,

@@ -34,7 +34,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from serving.help_format import HelpFormatter
+from selector.help_format import HelpFormatter
 from serving.zenoh_util import (
     CLOUD_TELEMETRY,
     EDGE_TELEMETRY,

@@ -20,7 +20,7 @@ def test_console_script_help(name, target):
     r = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.lstrip().startswith("usage:") and name in r.stdout
-    assert "(default: None)" not in r.stdout, "build the parser with serving.help_format.HelpFormatter"
+    assert "(default: None)" not in r.stdout, "build the parser with selector.help_format.HelpFormatter"
 
 
 def test_every_entry_point_names_a_main_function():

@@ -1,17 +1,10 @@
-"""The console scripts' help shows a default only where it tells something."""
+"""The console scripts' help shows a default only where it tells something (the module's doctest: an example)."""
 
 from __future__ import annotations
 
 import argparse
-import doctest
 
-import serving.help_format
-from serving.help_format import HelpFormatter
-
-
-def test_module_examples():
-    result = doctest.testmod(serving.help_format, optionflags=doctest.NORMALIZE_WHITESPACE)
-    assert result.attempted > 0 and result.failed == 0
+from selector.help_format import HelpFormatter
 
 
 def _help(*add: tuple[tuple[str, ...], dict]) -> str:

@@ -6,6 +6,10 @@ already say it. ``(default: None)`` says nothing (the option's own text tells wh
 flag's ``(default: False)`` says what its name does, and ``(default: the package's assets) (default: None)``
 says it twice.
 
+The module imports the standard library only, and nothing of the selector, so it also works copied alone into
+a ``selector/`` folder without the package's ``__init__`` (a namespace package, as in the Zenoh router's
+image, which carries no NumPy).
+
 >>> import argparse
 >>> p = argparse.ArgumentParser(prog="demo", formatter_class=HelpFormatter)
 >>> _ = p.add_argument("--n", type=int, default=3, help="how many")
