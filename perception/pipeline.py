@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 
 from perception.distill import DistillConfig
 from perception.errors import DatasetError
-from perception.fast_tier import VIEW_KINDS, view_kinds
+from perception.fast_tier import GAMMA, VIEW_KINDS, view_kinds
 from perception.scenes import SCENES
 from perception.train import TrainConfig
 from selector.help_format import HelpFormatter
@@ -289,8 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--views", type=_views_arg, default=f.views, metavar="VIEWS",
                    help="the views of every frame, comma-separated, the frame first, from "
                         f"{', '.join(VIEW_KINDS)} (mirror: the mirror image; gamma, bright: copies with their "
-                        "pixels raised to 1.4 and to 1/1.4), all one batch through the trunk; the answer is the "
-                        "views' mean and the gap head reads them all; 1 and 2 mean frame and frame,mirror")
+                        f"pixels raised to {GAMMA} and to 1/{GAMMA}), all one batch through the trunk; the answer is "
+                        "the views' mean and the gap head reads them all; 1 and 2 mean frame and frame,mirror")
     g.add_argument("--view-loss", choices=["answer", "each"], default=f.view_loss,
                    help="with several views, what is fitted to the slow model: the views' mean (answer) or every "
                         "view's answer (each: each view a model of the frame, their disagreement an ensemble's)")

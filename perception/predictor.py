@@ -174,7 +174,7 @@ class Predictor:
 
     @property
     def views(self) -> int:
-        """How many views of a frame the model takes (2: the frame and its mirror image)."""
+        """How many views of a frame the model takes (one per name in :attr:`view_kinds`)."""
         return len(self.view_kinds)
 
     def warmup(self, n: int = 3) -> None:
