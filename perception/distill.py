@@ -103,6 +103,8 @@ class DistillConfig:
                 raise ValueError(f"{name} must be >= 1")
         if self.qat_epochs < 0 or self.train_start < 0 or self.val_start < 0:
             raise ValueError("qat_epochs, train_start and val_start must be >= 0")
+        if self.seed < 0 or (self.init_seed is not None and self.init_seed < 0):
+            raise ValueError(f"seed and init_seed must be >= 0, got {self.seed} and {self.init_seed}")
         if not (self.lr > 0 and self.qat_lr > 0 and self.weight_decay >= 0 and self.gap_weight >= 0):
             raise ValueError("lr and qat_lr must be > 0; weight_decay and gap_weight >= 0")
         object.__setattr__(self, "views", view_kinds(self.views))  # frozen: normalized once, here

@@ -303,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "noise; perception.augment); its target stays the teacher's answer on the clean image")
     g.add_argument("--gap-weight", type=float, default=f.gap_weight,
                    help="weight of the gap head's loss on the trunk (0: the trunk ignores it)")
+    g.add_argument("--fast-init-seed", type=int, default=None, metavar="SEED",
+                   help="seed of the fast tier's initialization and batch order alone (default: --seed); its "
+                        "images stay those of --seed, the same render as a run with that seed")
     from perception.finetune import FinetuneConfig
 
     ft = FinetuneConfig(folder="", base="")
@@ -394,7 +397,8 @@ def _main(args: argparse.Namespace) -> int:
                                  width=args.fast_width, views=args.views, view_loss=args.view_loss,
                                  condition_weights=parse_condition_weights(args.condition_weight),
                                  gap_loss=args.gap_loss, gap_weight=args.gap_weight, augment=args.augment,
-                                 seed=args.seed, threads=args.threads, workers=args.workers,
+                                 seed=args.seed, init_seed=args.fast_init_seed, threads=args.threads,
+                                 workers=args.workers,
                                  checkpoint_every=args.checkpoint_every)
         if args.slow_from is not None and not (args.slow_from / "model_card.json").is_file():
             raise FileNotFoundError(f"--slow-from: {args.slow_from}/model_card.json not found")

@@ -388,6 +388,24 @@ def test_the_command_refuses_bad_arguments(tmp_path, capsys):
     assert "given twice" in capsys.readouterr().err
 
 
+def test_fast_init_seed_reaches_the_fast_tier_alone(tmp_path, monkeypatch, capsys):
+    import perception.pipeline as pipeline
+
+    seen = {}
+
+    def fake_run(out, slow_cfg, fast_cfg, **kwargs):
+        seen["slow"], seen["fast"] = slow_cfg, fast_cfg
+        return None  # as a run stopped before its end
+
+    monkeypatch.setattr(pipeline, "run", fake_run)
+    assert train_main(["--out", str(tmp_path / "x"), "--seed", "4", "--fast-init-seed", "7"]) == 1
+    assert (seen["fast"].seed, seen["fast"].init_seed, seen["slow"].seed) == (4, 7, 4)
+    assert train_main(["--out", str(tmp_path / "x")]) == 1
+    assert seen["fast"].init_seed is None  # then --seed seeds everything
+    assert train_main(["--out", str(tmp_path / "x"), "--fast-init-seed", "-1"]) == 2
+    assert "init_seed must be >= 0" in capsys.readouterr().err
+
+
 def test_cached_arrays_makes_its_folder_and_reuses_what_it_wrote(tmp_path):
     from perception.distill import cached_arrays
 
